@@ -12,6 +12,9 @@ from dataclasses import dataclass, field
 from gipipe.errors import StageError
 
 EFFECTS = ("ao", "direct", "indirect", "emission")
+# The effects whose values depend on a surface's BSDF: AO (below) counts escaping rays and
+# emission is what a surface gives off, so neither reads a material's reflectance.
+SHADED_EFFECTS = frozenset({"direct", "indirect"})
 
 AO_DEFINITION = (
     "ao = 1 - occlusion: the cosine-weighted fraction of the hemisphere around the mesh's shading "

@@ -40,9 +40,10 @@ standard error (`rank_pairs`, docs/scoring.md).
 Materials: a backend that shades every material Lambertian (``shading = "diffuse"``: the
 real-time backends and the bake) is scored, by default (``reference_materials="match"``),
 against a second reference rendered with ``materials="diffuse"`` when the stage has materials the
-reference renders principled (metallic, or rougher than 0.5 is not): its error then measures light
-transport, not the material model it lacks. That reference is recorded under the preset
-``<preset>-diffuse``; each row's ``reference_materials`` column says which one it was scored
+reference renders principled (metallic, or rougher than 0.5 is not) and the plan has an effect a
+BSDF shades (direct or indirect light; AO and emission read no material, so a plan of those
+renders one reference): its error then measures light transport, not the material model it
+lacks. That reference is recorded under the preset ``<preset>-diffuse``; each row's ``reference_materials`` column says which one it was scored
 against (``principled``: the reference rendered some material principled; ``diffuse``: all
 Lambertian). ``reference_materials="auto"`` scores every backend against the reference as is.
 """
@@ -468,8 +469,8 @@ class StageJobs:
                 self._batch_index(settings.spp) is not None:
             return self._accumulated(settings)
         started = time.perf_counter()
-        try:
-            return self._render(REFERENCE, self.options.reference_preset, settings)
+        try:   # labelled as the reference it is (``<preset>-diffuse``) in logs and results
+            return self._render(REFERENCE, preset, settings)
         finally:
             self.reference_seconds += time.perf_counter() - started
 

@@ -449,7 +449,18 @@ def test_a_bad_stage_is_one_line_exit_2_and_the_others_still_score(tmp_path, cap
 # Materials: diffuse-only backends against a materials=diffuse reference
 # --------------------------------------------------------------------------------------------
 
-def _panel_stage(usda, metallic: float, roughness: float):
+SUN = """
+def DistantLight "Sun"
+{
+    float inputs:angle = 0
+    float inputs:intensity = 2
+    float3 xformOp:rotateXYZ = (-40, 0, 0)
+    uniform token[] xformOpOrder = ["xformOp:rotateXYZ"]
+}
+"""
+
+
+def _panel_stage(usda, metallic: float, roughness: float, light: str = SUN):
     return usda(f"""
 def Mesh "Panel" (prepend apiSchemas = ["MaterialBindingAPI"])
 {{
@@ -474,14 +485,7 @@ def Scope "Looks"
         }}
     }}
 }}
-def DistantLight "Sun"
-{{
-    float inputs:angle = 0
-    float inputs:intensity = 2
-    float3 xformOp:rotateXYZ = (-40, 0, 0)
-    uniform token[] xformOpOrder = ["xformOp:rotateXYZ"]
-}}
-""")
+{light}""")
 
 
 def _direct_relmse(rows, backend):
@@ -490,15 +494,20 @@ def _direct_relmse(rows, backend):
 
 
 @needs_reference
-def test_diffuse_only_backends_are_scored_against_a_diffuse_reference(usda, tmp_path, cli):
+def test_diffuse_only_backends_are_scored_against_a_diffuse_reference(usda, tmp_path, cli,
+                                                                      caplog):
     diffuse_only = registered_backends(lambda b: b.screen_space and b.shading == "diffuse"
                                        and "direct" in b.effects)[:1]
     assert diffuse_only, "no diffuse-only backend with a direct AOV"
     (backend,) = diffuse_only
     stage = _panel_stage(usda, metallic=1.0, roughness=0.3)
     common = ["--backends", backend, "--resolution", "16x16", "--spp", "16", "--no-flip"]
+    caplog.set_level("INFO", logger="gipipe")
     code, _, _ = cli("score", stage, *common, "--out", tmp_path / "match")
     assert code == 0
+    # each reference is labelled as itself in the log
+    assert "stage/reference/default-diffuse: " in caplog.text
+    assert "stage/reference/default: " in caplog.text
     matched = read_metrics(tmp_path / "match" / "metrics.csv")
     assert {r["reference_materials"] for r in matched if r["backend"] == backend} == {"diffuse"}
     assert {r["reference_materials"] for r in matched if r["backend"] == "reference-noise"} \
@@ -525,6 +534,32 @@ def test_a_stage_without_glossy_materials_renders_one_reference(usda, tmp_path, 
     code, _, _ = cli("score", stage, "--backends", _realtime_backends()[0], "--resolution",
                      "8x8", "--spp", "4", "--no-flip", "--out", tmp_path)
     assert code == 0
+    assert {r["reference_materials"] for r in read_metrics(tmp_path / "metrics.csv")} \
+        == {"diffuse"}
+    assert not (tmp_path / "stage" / "reference" / "default-diffuse").exists()
+
+
+@needs_reference
+def test_an_ao_only_score_of_a_glossy_stage_renders_the_reference_and_its_twin_once(
+        usda, tmp_path, monkeypatch):
+    """AO reads no material: a metal panel without light (an AO-only plan) needs no
+    materials=diffuse reference; the reference and its noise twin are rendered once each."""
+    import gipipe.score
+
+    real, renders = gipipe.score.render_scene, []
+
+    def counting(scene, backend, preset="default", **kwargs):
+        if backend == "reference":
+            renders.append(preset)
+        return real(scene, backend, preset, **kwargs)
+
+    monkeypatch.setattr(gipipe.score, "render_scene", counting)
+    stage = _panel_stage(usda, metallic=1.0, roughness=0.3, light="")
+    assert load_stage(stage).effects.requested == {"ao"}
+    code = main(["score", str(stage), "--backends", _realtime_backends()[0], "--resolution",
+                 "8x8", "--spp", "2", "--no-flip", "--out", str(tmp_path)])
+    assert code == 0
+    assert renders == ["default", "default"]        # the reference and its twin (was 4)
     assert {r["reference_materials"] for r in read_metrics(tmp_path / "metrics.csv")} \
         == {"diffuse"}
     assert not (tmp_path / "stage" / "reference" / "default-diffuse").exists()

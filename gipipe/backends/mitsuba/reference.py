@@ -92,11 +92,13 @@ class ReferenceBackend(Backend):
 
     def principled_materials(self, scene, settings) -> list[str]:
         """Paths of the materials these settings render with a principled BSDF (none with
-        ``materials="diffuse"``): where the reference and a diffuse-only backend differ by
-        material, not by light transport."""
+        ``materials="diffuse"``, nor for a plan without an effect a BSDF shades: AO and emission
+        read no material, so their images are the same either way): where the reference and a
+        diffuse-only backend differ by material, not by light transport."""
         from gipipe.backends.mitsuba.translate import is_principled
+        from gipipe.effects import SHADED_EFFECTS
 
-        if settings.materials == "diffuse":
+        if settings.materials == "diffuse" or not scene.effects.requested & SHADED_EFFECTS:
             return []
         return [m.path for m in scene.materials if is_principled(m)]
 
