@@ -123,9 +123,13 @@ def test_the_passes_that_run_are_those_the_resolver_picks(name, scene):
 @pytest.mark.parametrize("name", registered_backends(
     lambda cls: declares_passes(cls) and "ao" in cls.effects))
 def test_an_ao_only_plan_runs_no_direct_light(name, scene):
+    """In every preset: a method with its own passes (ssdo's thesis) follows the plan too."""
     backend = get_backend(name)
-    result = backend.render(scene, backend.settings_for("default", scene, **FAST),
-                            EffectPlan(frozenset({"ao"}), "authored"))
-    assert set(result.aovs) == {"ao"}
-    assert "ao" in result.timings_ms
-    assert not {"shadow", "direct", "composite"} & set(result.timings_ms)
+    for preset in backend.presets:
+        result = backend.render(scene, backend.settings_for(preset, scene, **FAST),
+                                EffectPlan(frozenset({"ao"}), "authored"))
+        assert set(result.aovs) == {"ao"}, preset
+        assert "ao" in result.timings_ms, preset
+        assert not {"shadow", "direct"} & set(result.timings_ms), preset
+        if preset == "default":   # (the thesis' composition brings its AO to full resolution)
+            assert "composite" not in result.timings_ms

@@ -299,14 +299,17 @@ def screen_space_passes(name: str, settings, plan, ao_reads=(), downsample_reads
 def thesis_passes(name: str, plan, ssdo: bool):
     """The `PassGraph` of ``method = "thesis"`` (`gipipe.backends.gl.thesis`): the G-buffer,
     the raster pass' light, ao, blur, and the composition, which always runs (it brings the
-    blurred AO back to full resolution). SSDO's AO reads the light; SSAO's composition reads
-    it only for a plan with radiance."""
+    blurred AO back to full resolution). The light is read only for a plan with radiance: by
+    the composition, and by SSDO's AO (its light buffer lowers the occlusion and sends the
+    bounce); an AO-only plan has no light to simulate, so SSDO's AO reads a black light buffer
+    and is the thesis' occlusion alone."""
     from gipipe.backends.gl.raster import gbuffer_pass, lighting_passes
     from gipipe.backends.passes import Pass, PassGraph
 
     light = ("direct_light", "ambient")
-    ao_reads = ("depth", "normal") + (("position", "albedo", "emission") + light if ssdo else ())
-    lit = ssdo or "beauty" in plan.aovs
+    lit = "beauty" in plan.aovs
+    ao_reads = ("depth", "normal") + (("position", "albedo") if ssdo else ()) \
+        + (("emission",) + light if ssdo and lit else ())
     return PassGraph(name, [
         gbuffer_pass(), *lighting_passes(),
         Pass("ao", reads=ao_reads, writes=("raw_ao",)),
@@ -495,8 +498,7 @@ class SSAOBackend(ScreenSpaceBackend):
 def thesis_frame(scene, settings, plan, radius: float, indirect_radius, want_direct: bool):
     """``render_frame`` of `ScreenSpaceBackend.frames_result` for ``method = "thesis"``
     (`gipipe.backends.gl.thesis`); ``indirect_radius`` None = SSAO, else SSDO. ``want_direct``:
-    the schedule has the raster pass' light (`thesis_passes`: always for SSDO, whose AO reads
-    the light buffer)."""
+    the schedule has the raster pass' light (`thesis_passes`: a plan with radiance)."""
     from gipipe.backends.gl import thesis
     from gipipe.backends.gl.gbuffer import render_gbuffer
 

@@ -7,7 +7,9 @@ SSDO exactly as its appendix computes it (Alisavakis 2018, ch. 3.2.3, 3.3.4;
 `gipipe.backends.gl.thesis`): the SSAO formula at bias 0.6 with the occlusion weighted by the
 occluder's light, ``ao += 1 - occ (1 - L_a)``, a bounce from every sample,
 ``(c_s + L_s) L_s s_i cos1 cos2 / (|s_d (P_s - P)|^2 + o_d)`` scaled by ``c s_e / N``, composed as
-``(e + colour) ao``. The rest of this docstring describes the ritschel method.
+``(e + colour) ao``; on an AO-only plan the light buffer is black (no light is simulated, so
+no raster pass runs) and its AO is the occlusion alone. The rest of this docstring describes
+the ritschel method.
 Passes: gbuffer, shadow + direct (raster, ``shade_direct``), [peel], [downsample], ao
 (``ssdo.frag.glsl``: directional occlusion and, when the plan asks for indirect light, the
 bounce), blur (the SSAO's geometry-aware blur), [upsample: AO-only plans], composite (which

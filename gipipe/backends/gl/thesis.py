@@ -118,7 +118,9 @@ def thesis_passes(targets, gbuffer, lighting, settings, radius: float,
 
     radius: the AO radius, world units; indirect_radius: SSDO's (None: SSAO).
     lighting: the raster pass' `DirectLighting` (SSDO's light buffer and the composition's
-    colour); None for an SSAO AO-only plan, whose composition then only gives a valid "ao".
+    colour); None for an AO-only plan, whose composition then only gives a valid "ao" (SSDO's
+    light buffer is then black, emission included: no light is in the plan, so its AO is the
+    occlusion alone, as gipipe's AO means).
     The composition always runs: it brings the blurred AO back to full resolution.
     """
     from gipipe.backends.gl.context import load_program, timed
@@ -131,9 +133,11 @@ def thesis_passes(targets, gbuffer, lighting, settings, radius: float,
     inputs = {"u_depth": gbuffer.depth, "u_normal": gbuffer.normal}
     uniforms = {**common_uniforms(settings, gbuffer),
                 **ao_uniforms(settings, radius, indirect_radius)}
-    if ssdo:   # the light buffer is part of SSDO's AO too: the raster pass always runs
+    if ssdo:   # the light buffer is part of SSDO's AO too (black without the raster pass)
+        black = targets.constant()
         inputs.update(u_position=gbuffer.position, u_albedo=gbuffer.albedo,
-                      u_direct=lighting.direct, u_emission=gbuffer.emission,
+                      u_direct=black if lighting is None else lighting.direct,
+                      u_emission=black if lighting is None else gbuffer.emission,
                       u_ambient=ambient_of(targets, lighting))
     raw = targets.texture(gbuffer.size)
     out = {"raw": raw}
