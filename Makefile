@@ -32,8 +32,8 @@ DEMO_STAGES := stages/cornell_box.usda stages/hallway.usda stages/window_interio
 # shadow pass costs about a second a render at any resolution, 3 renders a frame. --merge puts
 # it in the same folder and report (its section has the per-frame error and flicker plot).
 DEMO_SHOT := stages/hallway_walk.usda
-DEMO_SHOT_SCORE := --backends raster,gtao,hbao,bake --preset low --no-flip --resolution 32x24 \
-	--spp 64
+DEMO_SHOT_SCORE := --frames 0:15 --backends raster,gtao,hbao,bake --preset low --no-flip \
+	--resolution 32x24 --spp 64
 
 # The main job: score every backend on the built-in stages and the shot, then the HTML report.
 demo: setup

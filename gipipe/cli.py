@@ -27,10 +27,11 @@ CameraOpt = typer.Option(None, "--camera", help="Camera prim path (wins over Ren
 ResolutionOpt = typer.Option(None, "--resolution",
                              help="WxH in pixels (wins over RenderSettings; default 512x512).")
 TimeOpt = typer.Option(None, "--time", help="Time code (default: the stage's start time code).")
-FramesOpt = typer.Option(None, "--frames", metavar="START:END[:STEP]",
-                         help="A shot: these time codes (END included), one EXR per frame in "
-                              "<frame> folders (f0003). Default: the stage's time range when it "
-                              "animates something (docs/scoring.md, Shots), else one frame.")
+FramesOpt = typer.Option(None, "--frames", metavar="START:END[:STEP]|stage",
+                         help="A shot: these time codes (END included), or 'stage' for the "
+                              "stage's time range; one EXR per frame in <frame> folders (f0003). "
+                              "Default: one frame, the start time code, as usdrecord "
+                              "(docs/scoring.md, Shots).")
 
 
 def parse_resolution(text: str | None) -> tuple[int, int] | None:

@@ -80,8 +80,8 @@ def render_stage(stage: str | Path, backend_name: str, out: str | Path, *, prese
                  resolution=None, camera=None, time=None, shot_frames: str | None = None,
                  **overrides) -> Path:
     """Render one frame (``time``, default the start time code) or a shot (``shot_frames``
-    START:END[:STEP], as ``--frames``; else the stage's time range when it animates something:
-    `gipipe.shot`) and write the output contract. ``preset`` is a built-in preset's name or a ``.toml`` preset
+    START:END[:STEP] or ``stage``, as ``--frames``: `gipipe.shot`) and write the output
+    contract. ``preset`` is a built-in preset's name or a ``.toml`` preset
     file (`gipipe.presets`, labelled by its stem). Returns the folder written: for a shot the
     one holding a folder per frame (``OUT/<stage>/<backend>/<preset>/<frame>/``)."""
     from gipipe.errors import GipipeError

@@ -11,7 +11,7 @@ backend, and for every AOV both produced compute `gipipe.metrics` on all pixels 
     DIR/metrics.csv                                                    tidy rows (gipipe.io.csv)
     DIR/_jobs/<stage>/<backend>/<preset>.json                          finished-job records
 
-A shot (`gipipe.shot`: ``--frames``, or a stage whose time range animates something) is one
+A shot (`gipipe.shot`: ``--frames START:END[:STEP]``, or ``stage``: its time range) is one
 graph per frame (a `gipipe.shot.ShotFrame` unit: the stage loaded at that time code), each with
 its reference, jobs and records, every path above one ``<frame>`` folder deeper
 (``.../<preset>/f0003/``, ``_jobs/<stage>/<backend>/<preset>/f0003.json``,
@@ -976,7 +976,7 @@ def run_score(stages, options: ScoreOptions, console=None) -> ScoreSummary:
     paths = shot_units(expand_stages(stages), options.frames)
     if options.until_resolved and any(isinstance(p, ShotFrame) for p in paths):
         raise GipipeError("--until-resolved: scores single frames; this batch has a shot "
-                          "(--frames, or a stage whose time range animates something)")
+                          "(--frames)")
     # --merge: DIR's rows, read first so a malformed file stops the batch before any render.
     previous = previous_rows(Path(options.out)) if options.merge else None
     ranked: dict[str, list[dict]] = {}     # --until-resolved: each stage's decided rankings

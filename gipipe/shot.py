@@ -1,11 +1,13 @@
 """Shots: the frames of a stage that ``gipipe render`` and ``gipipe score`` evaluate.
 
 A shot is a list of USD time codes. It comes from ``--frames START:END[:STEP]`` (END included,
-as USD's time ranges), or else from the stage's own time range (``startTimeCode`` ..
-``endTimeCode``, step 1) when the stage animates something (an attribute with more than one time
-sample: a camera path, a moving object or light). Anything else is a single frame at the
-stage's start time code (or the default time), rendered as before a shot existed: no frame
-component in any path, an empty ``frame`` column.
+as USD's time ranges) or ``--frames stage``: the stage's own time range (``startTimeCode`` ..
+``endTimeCode``, step 1). Without ``--frames`` a stage is one frame, as ``usdrecord`` renders
+one: the stage's start time code (or the default time), with no frame component in any path and
+an empty ``frame`` column. When such a stage animates something gipipe reads (`animation`: a
+camera path, a moving object or light, ...), one line says so and how to render the shot;
+animation gipipe does not read (skinning: meshes are drawn at their rest pose) is named in that
+line and never makes a shot of its own.
 
 Every frame is loaded on its own (`gipipe.scene.load_stage` with ``time=``): time-sampled
 transforms, points, lights and cameras are all read at that time code by the one loader
@@ -16,6 +18,7 @@ Frame labels (`frame_label`) are the path component of a frame: ``f0003`` for ti
 """
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +28,10 @@ import numpy as np
 
 from gipipe.errors import GipipeError, StageError
 
+log = logging.getLogger("gipipe")
+
+# ``--frames stage``: the stage's own time range.
+STAGE_RANGE = "stage"
 class ShotFrame(NamedTuple):
     """One frame of a shot as a unit of a batch (`gipipe.jobs.run_local` / ``run_dask`` take
     stage paths): os.PathLike and ``str`` as its stage file, so everything that names or opens
@@ -88,14 +95,18 @@ def parse_frames(text: str) -> tuple[float, ...]:
     """``START:END[:STEP]`` -> the time codes START, START + STEP, ... <= END (END included).
 
     A single number is one frame. STEP defaults to 1 and must be > 0; END >= START.
+    ``stage`` (`STAGE_RANGE`) gives (): the stage's own range, which `stage_shot` reads.
     Bad text raises `GipipeError` (exit 2) naming the flag."""
+    if str(text) == STAGE_RANGE:
+        return ()
     parts = str(text).split(":")
     try:
         values = [float(p) for p in parts]
     except ValueError:
         values = []
     if not 1 <= len(values) <= 3 or not all(math.isfinite(v) for v in values):
-        raise GipipeError(f"--frames {text!r}: expected START:END[:STEP] (time codes), e.g. 0:15")
+        raise GipipeError(f"--frames {text!r}: expected START:END[:STEP] (time codes), e.g. "
+                          f"0:15, or {STAGE_RANGE} (the stage's time range)")
     if len(values) == 1:
         return (values[0],)
     start, end = values[0], values[1]
@@ -117,37 +128,114 @@ def frame_label(time: float) -> str:
     return f"f{sign}{int(whole):04d}" + (f".{fraction}" if fraction else "")
 
 
-def animated(stage) -> bool:
-    """Whether any attribute of the composed ``stage`` has more than one time sample."""
+# What gipipe reads at a time code, by kind (`gipipe.scene.load_stage` with ``time=``), and what
+# it does not: skinning (UsdSkel: skeletons, their animations, joint bindings and blend shapes)
+# is drawn at the rest pose.
+READ_KINDS = ("transforms", "points", "geometry", "cameras", "lights", "visibility",
+              "material inputs")
+SKINNING = "skinning"
+
+
+@dataclass(frozen=True)
+class Animation:
+    """What a stage animates (attributes with more than one time sample), by kind: ``read``,
+    the `READ_KINDS` gipipe reads at each frame's time code; ``unread``, the kinds it draws at one
+    pose whatever the time (``skinning``, or ``other attributes`` it never reads)."""
+
+    read: tuple[str, ...] = ()
+    unread: tuple[str, ...] = ()
+
+
+def animation_kind(prim, name: str) -> str:
+    """The kind of animation of attribute ``name`` on ``prim`` (`READ_KINDS`, `SKINNING`, or
+    ``other attributes``)."""
+    from pxr import UsdGeom, UsdLux, UsdShade, UsdSkel
+
+    if name.startswith(("skel:", "primvars:skel:")) or prim.IsA(UsdSkel.Skeleton) \
+            or prim.IsA(UsdSkel.Animation) or prim.IsA(UsdSkel.BlendShape):
+        return SKINNING
+    if name.startswith("xformOp:") or name == "xformOpOrder":
+        return "transforms"
+    if name == "visibility":
+        return "visibility"
+    if prim.IsA(UsdGeom.Camera):
+        return "cameras"
+    if prim.HasAPI(UsdLux.LightAPI):
+        return "lights"
+    if prim.IsA(UsdShade.Shader) or prim.IsA(UsdShade.NodeGraph):
+        return "material inputs"
+    if prim.IsA(UsdGeom.PointBased) and name in ("points", "normals"):
+        return "points"
+    if prim.IsA(UsdGeom.Gprim) or prim.IsA(UsdGeom.PointInstancer) or prim.IsA(UsdGeom.Subset):
+        return "geometry"
+    return "other attributes"
+
+
+def animation(stage) -> Animation:
+    """What the composed ``stage`` animates (`Animation`), from every attribute with more than
+    one time sample."""
     from pxr import Usd
 
+    kinds: set[str] = set()
     for prim in Usd.PrimRange(stage.GetPseudoRoot(), Usd.TraverseInstanceProxies()):
         for attribute in prim.GetAttributes():
             if attribute.GetNumTimeSamples() > 1:
-                return True
-    return False
+                kinds.add(animation_kind(prim, attribute.GetName()))
+    return Animation(tuple(k for k in READ_KINDS if k in kinds),
+                     tuple(sorted(kinds - set(READ_KINDS))))
 
 
-def stage_shot(path: str | Path, frames: str | None = None) -> Shot | None:
-    """The shot of a stage: ``--frames`` text when given, else the stage's time range when it
-    animates something (`animated`), else None (one frame, as without shots).
-    A stage that cannot be opened raises `StageError` (one line naming it)."""
-    if frames is not None:
-        return Shot(parse_frames(frames), "--frames")
-    from gipipe.scene import open_stage
-
-    stage = open_stage(Path(path))
+def _time_range(stage, path) -> tuple[float, float] | None:
+    """(start, end) of the stage's authored time range when it spans more than one time code."""
     if not stage.HasAuthoredTimeCodeRange():
         return None
     start, end = stage.GetStartTimeCode(), stage.GetEndTimeCode()
     if not (math.isfinite(start) and math.isfinite(end)):
         raise StageError(Path(path), f"time range {start}..{end} is not finite")
-    if end <= start or not animated(stage):
+    return (start, end) if end > start else None
+
+
+def one_frame_line(path, start: float, end: float, found: Animation) -> str | None:
+    """The line a stage rendered as one frame prints when it animates something (None when it
+    animates nothing): what gipipe reads and how to render the shot, and what it does not read."""
+    name = Path(path).name
+    count = int(math.floor(end - start + 1e-9)) + 1
+    unread = ", ".join(f"{kind} (drawn at the rest pose)" if kind == SKINNING else kind
+                       for kind in found.unread)
+    if found.read:
+        line = (f"{name} animates {', '.join(found.read)} over time codes {start:g}..{end:g}; "
+                f"rendering one frame (time code {start:g}): for the shot give --frames "
+                f"{STAGE_RANGE} ({count} frames) or --frames START:END[:STEP]")
+        return f"{line}; also animated, not read by gipipe: {unread}" if unread else line
+    if found.unread:
+        return (f"{name} animates only what gipipe does not read: {unread}; rendering one "
+                f"frame (time code {start:g}), as every frame would look the same")
+    return None
+
+
+def stage_shot(path: str | Path, frames: str | None = None) -> Shot | None:
+    """The shot of a stage: ``--frames`` text when given (``stage``: its time range, None when
+    it has none of two frames or more), else None: one frame, with `one_frame_line` logged when
+    the stage animates something. A stage that cannot be opened raises `StageError` (one line
+    naming it)."""
+    if frames is not None and frames != STAGE_RANGE:
+        return Shot(parse_frames(frames), "--frames")
+    from gipipe.scene import open_stage
+
+    stage = open_stage(Path(path))
+    found = _time_range(stage, path)
+    if found is None:
+        return None
+    start, end = found
+    if frames is None:
+        line = one_frame_line(path, start, end, animation(stage))
+        if line:
+            log.info("%s", line)
         return None
     count = int(math.floor(end - start + 1e-9)) + 1
     if count > MAX_FRAMES:
         raise StageError(Path(path), f"time range {start:g}..{end:g} has {count} frames, more "
-                                     f"than {MAX_FRAMES}; choose some with --frames")
+                                     f"than {MAX_FRAMES}; choose some with --frames START:END")
     return Shot(tuple(start + i for i in range(count)), "time range")
 
 

@@ -28,8 +28,8 @@ tie, and neither a tie nor an equivalent setting is an improvement. Settings ove
 Each stage is scored through a layer over it that asks for AO alone (`ao_layers`): the error is
 the AO's, and so is the time per frame.
 
-A stage that is a shot (``--frames``, or its own animated time range: `gipipe.shot`) is scored
-per frame: its error is the frames' mean (their standard errors combined as above), and each
+A stage that is a shot (``--frames``, or ``--frames stage``: its time range, `gipipe.shot`) is
+scored per frame: its error is the frames' mean (their standard errors combined as above), and each
 setting's AO flicker over the shot (metrics.csv's ``shot`` row, `gipipe.temporal`) is reported
 beside it. Flicker is not optimised: ``--max-flicker`` only rules settings out, as the budget
 does.
@@ -301,14 +301,14 @@ def check_options(stages, options: TuneOptions):
         twice = next(n for n in names if names.count(n) > 1)
         raise TuneError(f"{next(p for p in paths + checks if p.stem == twice)}: given twice (or "
                         f"two stages named {twice!r}); every stage needs its own name in --out")
-    if options.max_flicker is not None and options.frames is None:
+    if options.max_flicker is not None:
         from gipipe.shot import ShotFrame, shot_units
 
-        units = shot_units(paths, None)
+        units = [] if options.frames is None else shot_units(paths, options.frames)
         if sum(isinstance(u, ShotFrame) for u in units) < 2:
             raise TuneError(f"--max-flicker {options.max_flicker:g}: no tuning stage is a shot "
-                            "of two frames or more (its time range animates nothing); give "
-                            "--frames START:END")
+                            "of two frames or more; give --frames START:END, or --frames stage "
+                            "for a stage's time range")
     return backend, knobs, paths, checks
 
 
@@ -319,7 +319,7 @@ def check_options(stages, options: TuneOptions):
 class _Scorer:
     """Scores settings of one backend on a set of stages into one score folder.
 
-    A stage that is a shot (``--frames``, or its own animated time range: `gipipe.shot`) is
+    A stage that is a shot (``--frames``, or ``--frames stage``: its time range, `gipipe.shot`) is
     scored frame by frame as ``gipipe score`` does; its error is the mean of its frames' (the
     ``mean`` row of metrics.csv), their standard errors combined as sqrt(sum se_f^2) / n, its
     time the frames' mean, and its flicker the ``shot`` row's AO flicker."""

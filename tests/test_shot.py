@@ -9,7 +9,7 @@ import pytest
 import gipipe  # noqa: F401  (before anything that may import drjit)
 from gipipe.errors import GipipeError
 from gipipe.scene import load_stage
-from gipipe.shot import frame_label, parse_frames, shot_aggregates, stage_shot
+from gipipe.shot import frame_label, parse_frames, shot_aggregates, shot_units, stage_shot
 
 ROOT = Path(__file__).resolve().parents[1]
 WALK = ROOT / "stages" / "hallway_walk.usda"
@@ -18,7 +18,8 @@ OCCLUDER = ROOT / "stages" / "moving_occluder.usda"
 
 @pytest.mark.parametrize("text, frames", [
     ("0:3", (0.0, 1.0, 2.0, 3.0)), ("2:8:3", (2.0, 5.0, 8.0)), ("7", (7.0,)),
-    ("0:1:0.5", (0.0, 0.5, 1.0)), ("-2:0", (-2.0, -1.0, 0.0)), ("0:10:4", (0.0, 4.0, 8.0))])
+    ("0:1:0.5", (0.0, 0.5, 1.0)), ("-2:0", (-2.0, -1.0, 0.0)), ("0:10:4", (0.0, 4.0, 8.0)),
+    ("stage", ())])   # the stage's own range: stage_shot reads it
 def test_frames_text(text, frames):
     assert parse_frames(text) == frames
 
@@ -34,16 +35,115 @@ def test_frame_labels_sort_and_name_paths():
         "f0000", "f0003", "f0012.5", "f-0002", "f10000"]
 
 
-def test_a_stage_is_a_shot_when_its_time_range_animates_something(usda):
-    assert len(stage_shot(WALK)) == 16 and stage_shot(WALK).source == "time range"
-    assert stage_shot(OCCLUDER).labels[-1] == "f0015"
-    assert stage_shot(ROOT / "stages" / "cornell_box.usda") is None   # no time range
+def test_a_stage_is_one_frame_unless_frames_asks_for_its_time_range(usda, caplog):
+    caplog.set_level("INFO", logger="gipipe")
+    assert stage_shot(WALK) is None                                  # one frame, as usdrecord
+    assert "hallway_walk.usda animates transforms" in caplog.text
+    assert "--frames stage (16 frames)" in caplog.text
+    assert len(stage_shot(WALK, "stage")) == 16 and stage_shot(WALK, "stage").source == \
+        "time range"
+    assert stage_shot(OCCLUDER, "stage").labels[-1] == "f0015"
+    assert stage_shot(ROOT / "stages" / "cornell_box.usda", "stage") is None   # no time range
     still = usda('def Mesh "M"\n{\n    point3f[] points = [(0,0,0), (1,0,0), (0,1,0)]\n'
                  '    int[] faceVertexCounts = [3]\n    int[] faceVertexIndices = [0, 1, 2]\n}',
                  meta='defaultPrim = "World"\n    metersPerUnit = 1\n    upAxis = "Y"\n'
                       '    startTimeCode = 0\n    endTimeCode = 100')
+    caplog.clear()
     assert stage_shot(still) is None          # a range over nothing animated: one frame
+    assert caplog.text == ""                  # and nothing to say about it
+    assert len(stage_shot(still, "stage")) == 101                # asked for: the range
     assert stage_shot(still, "0:2").times == (0.0, 1.0, 2.0)   # --frames wins
+
+
+RANGE = 'defaultPrim = "World"\n    metersPerUnit = 1\n    upAxis = "Y"\n' \
+        '    startTimeCode = 0\n    endTimeCode = 2'
+
+# A quad skinned to one joint whose SkelAnimation moves it: animation gipipe does not read.
+SKINNED = """
+def SkelRoot "Rig" (prepend apiSchemas = ["SkelBindingAPI"])
+{
+    rel skel:skeleton = </World/Rig/Skel>
+    def Skeleton "Skel" (prepend apiSchemas = ["SkelBindingAPI"])
+    {
+        uniform token[] joints = ["root"]
+        uniform matrix4d[] bindTransforms = [IDENTITY]
+        uniform matrix4d[] restTransforms = [IDENTITY]
+        rel skel:animationSource = </World/Rig/Skel/Walk>
+        def SkelAnimation "Walk"
+        {
+            uniform token[] joints = ["root"]
+            float3[] translations.timeSamples = {0: [(0, 0, 0)], 2: [(1, 0, 0)]}
+            quatf[] rotations = [(1, 0, 0, 0)]
+            half3[] scales = [(1, 1, 1)]
+        }
+    }
+    def Mesh "Quad" (prepend apiSchemas = ["SkelBindingAPI"])
+    {
+        int[] faceVertexCounts = [4]
+        int[] faceVertexIndices = [0, 1, 2, 3]
+        point3f[] points = [(-2, -2, 0), (2, -2, 0), (2, 2, 0), (-2, 2, 0)]
+        int[] primvars:skel:jointIndices = [0, 0, 0, 0] (interpolation = "vertex")
+        float[] primvars:skel:jointWeights = [1, 1, 1, 1] (interpolation = "vertex")
+        matrix4d primvars:skel:geomBindTransform = IDENTITY
+    }
+}
+""".replace("IDENTITY", "((1, 0, 0, 0), (0, 1, 0, 0), (0, 0, 1, 0), (0, 0, 0, 1))")
+
+# The same quad moved by its own transform: animation gipipe reads.
+MOVED = """
+def Mesh "Quad"
+{
+    int[] faceVertexCounts = [4]
+    int[] faceVertexIndices = [0, 1, 2, 3]
+    point3f[] points = [(-2, -2, 0), (2, -2, 0), (2, 2, 0), (-2, 2, 0)]
+    double3 xformOp:translate.timeSamples = {0: (0, 0, 0), 2: (1, 0, 0)}
+    uniform token[] xformOpOrder = ["xformOp:translate"]
+}
+"""
+
+
+def _frame_folders(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir() if p.is_dir())
+
+
+def test_a_stage_animated_by_skinning_only_renders_one_frame_and_says_why(usda, tmp_path, cli,
+                                                                        caplog):
+    pytest.importorskip("moderngl")
+    caplog.set_level("INFO", logger="gipipe")
+    stage = usda(SKINNED, meta=RANGE)
+    code, out, err = cli("render", stage, "--backend", "gtao", "--resolution", "16x12",
+                         "--out", tmp_path)
+    assert code == 0, err
+    folder = tmp_path / "stage" / "gtao" / "default"
+    assert Path(out.strip()) == folder and (folder / "aovs.exr").exists()
+    assert _frame_folders(folder) == []
+    (line,) = [r.getMessage() for r in caplog.records if "animates" in r.getMessage()]
+    assert "only what gipipe does not read: skinning" in line and "--frames" not in line
+
+
+def test_a_moving_stage_renders_one_frame_with_a_hint_or_the_frames_asked_for(usda, tmp_path,
+                                                                            cli, caplog):
+    pytest.importorskip("moderngl")
+    caplog.set_level("INFO", logger="gipipe")
+    stage = usda(MOVED, meta=RANGE)
+    common = ("--backend", "gtao", "--resolution", "16x12", "--set", "frames=1",
+              "--set", "warmup=0")
+    code, out, err = cli("render", stage, *common, "--out", tmp_path / "one")
+    assert code == 0, err
+    folder = tmp_path / "one" / "stage" / "gtao" / "default"
+    assert (folder / "aovs.exr").exists() and _frame_folders(folder) == []
+    (line,) = [r.getMessage() for r in caplog.records if "animates" in r.getMessage()]
+    assert "animates transforms over time codes 0..2" in line
+    assert "--frames stage (3 frames)" in line
+    # score, sweep and tune batch the same units: one per stage, or one per frame asked for
+    assert shot_units([stage]) == [stage] and len(shot_units([stage], "stage")) == 3
+    for frames, labels in (("0:1", ["f0000", "f0001"]), ("stage", ["f0000", "f0001", "f0002"])):
+        caplog.clear()
+        code, out, err = cli("render", stage, *common, "--frames", frames,
+                             "--out", tmp_path / frames.replace(":", "-"))
+        assert code == 0, err
+        assert _frame_folders(Path(out.strip())) == labels
+        assert "animates" not in caplog.text        # asked for frames: nothing to suggest
 
 
 def test_each_frame_reads_the_animation_at_its_time_code():
