@@ -7,6 +7,8 @@
                                                  gipipe:* metadata (backend, preset, settings, ...)
     DIR/<stage>/<backend>/<preset>/timings.json  `TIMINGS_SCHEMA` (docs/scoring.md)
     DIR/<stage>/<backend>/<preset>/<aov>.png     previews (`gipipe.io.outputs.write_previews`)
+    DIR/<stage>/warnings.json                    the scene's warnings, also printed once
+                                                 (`gipipe.io.scene_warnings`)
 
 A frame of a shot (`gipipe.shot`) writes the same files one folder deeper, in
 ``DIR/<stage>/<backend>/<preset>/<frame>/`` (``f0003``).
@@ -26,6 +28,7 @@ from gipipe.backends.registry import available_backends, get_backend
 from gipipe.errors import StageError
 from gipipe.io.atomic import write_json
 from gipipe.io.outputs import output_dir, safe_name, write_previews
+from gipipe.io.scene_warnings import warning_lines, write_warnings
 from gipipe.scene import Scene, load_stage
 
 log = logging.getLogger("gipipe")
@@ -95,22 +98,31 @@ def render_stage(stage: str | Path, backend_name: str, out: str | Path, *, prese
     if time is not None and shot_frames is not None:
         raise GipipeError("--time and --frames: give one (a time code, or a shot's frames)")
     shot = None if time is not None else stage_shot(stage, shot_frames)
+    warnings: list[str] = []   # the scene's, over every frame (`gipipe.io.scene_warnings`)
     if shot is None:
-        return _render_frame(stage, backend_name, out, preset, resolution, camera, time, None,
-                             overrides)
-    scene_name = None
-    for t, label in zip(shot.times, shot.labels):
-        folder = _render_frame(stage, backend_name, out, preset, resolution, camera, t, label,
-                               overrides)
-        scene_name = folder.parent.parent.parent.name
-    return output_dir(out, scene_name, backend_name, preset)
+        folder = _render_frame(stage, backend_name, out, preset, resolution, camera, time, None,
+                               overrides, warnings)
+        scene_name = folder.parent.parent.name
+    else:
+        for t, label in zip(shot.times, shot.labels):
+            folder = _render_frame(stage, backend_name, out, preset, resolution, camera, t,
+                                   label, overrides, warnings)
+            scene_name = folder.parent.parent.parent.name
+        folder = output_dir(out, scene_name, backend_name, preset)
+    write_warnings(out, scene_name, stage, warnings)
+    return folder
 
 
 def _render_frame(stage, backend_name: str, out, preset: str, resolution, camera, time,
-                  frame: str | None, overrides: dict) -> Path:
+                  frame: str | None, overrides: dict, warnings: list[str]) -> Path:
     """One frame of `render_stage`: load the stage at ``time``, render, write (under
-    ``frame``, a shot's frame label, when given)."""
+    ``frame``, a shot's frame label, when given). The scene's warnings join ``warnings``; the
+    first frame prints them (`warning_lines`)."""
     scene = load_stage(stage, time=time, camera=camera, resolution=resolution)
+    if not warnings:
+        for line in warning_lines(stage, scene.warnings):
+            log.warning("%s", line)
+    warnings += scene.warnings
     if "output_dir" in get_backend(backend_name).Settings.names():
         overrides.setdefault("output_dir", str(out))  # e.g. bake: lightmaps beside the AOVs
     settings = get_backend(backend_name).settings_for(preset, scene, **overrides)

@@ -5,7 +5,8 @@ and nothing outside DIR read. It has two views:
 
 - **Summary**: per stage and AOV, the backends ranked by their error against the reference,
   with the confidence of each place; each backend's time per frame and one-off (bake) cost;
-  the accuracy-vs-time Pareto plot; the reference's spp and noise; each run's settings. Every
+  the accuracy-vs-time Pareto plot; the reference's spp and noise; the scene's warnings
+  (``DIR/<stage>/warnings.json``, `gipipe.io.scene_warnings`); each run's settings. Every
   table sorts by a click on its header.
 - **Viewer**: two images of one stage and AOV (the reference, any backend, a backend's error
   map ``error_abs`` or its FLIP map, both from score's ``errors_<aov>.exr``) in a split view or side by side, zoom and pan
@@ -247,7 +248,10 @@ def _stage_data(root: Path, stage: str, rows: list[dict], pareto: list[dict],
                      "glossy); " + ", ".join(diffuse) + " shade every material Lambertian and "
                      "are scored against a materials=diffuse reference (metrics.csv column "
                      "reference_materials)")
+    from gipipe.io.scene_warnings import read_warnings
+
     return {"name": stage, "width": first["width"], "height": first["height"], "notes": notes,
+            "warnings": read_warnings(root, stage),
             "reference_spp": first.get("reference_spp"), "reference_rel_stderr": noise,
             "reference_settings": reference_settings, "aovs": aovs, "runs": run_data,
             "ranking": {aov: rank_runs(rows, aov, [r for r in ranking_rows if r["aov"] == aov])

@@ -561,7 +561,8 @@ class StageJobs:
                  "reference_spp": self.reference_spp,
                  "own_rel_stderr": reference_rel_stderr(self.reference, None)
                  if self.reference is not None else {},
-                 "regions": self.regions, "reference_seconds": self.reference_seconds}
+                 "regions": self.regions, "reference_seconds": self.reference_seconds,
+                 "warnings": list(self.scene.warnings)}
         if self.options.until_resolved:
             job, key = rounds_job(self)
             found.update(rounds_job=list(job), rounds_key=key,
@@ -1024,6 +1025,7 @@ def run_score(stages, options: ScoreOptions, console=None) -> ScoreSummary:
         else:
             rankings += stage_rankings(out, stage.name, stage.records, options.reference_preset,
                                        found["regions"], found["reference_spp"])
+    record_warnings(out, batch.stages)
     for name, frames in shots.items():
         frames.sort(key=lambda done: done[0].summary["time"])
         all_rows += shot_rows(out, name, frames, options)
@@ -1041,6 +1043,22 @@ def run_score(stages, options: ScoreOptions, console=None) -> ScoreSummary:
                         batch.input_errors, rankings, rankings_csv, rounds,
                         {s.name: s.summary["reference_seconds"] for s in batch.stages},
                         batch.workers)
+
+
+def record_warnings(out: Path, stages) -> None:
+    """Each scored stage's scene warnings (over its frames, each once): printed once and
+    written to ``DIR/<stage>/warnings.json`` (`gipipe.io.scene_warnings`), which the report
+    shows. stages: `gipipe.jobs.StageDone` of the batch."""
+    from gipipe.io.scene_warnings import warning_lines, write_warnings
+
+    found: dict[str, tuple[str, list[str]]] = {}
+    for stage in stages:
+        path, warnings = found.setdefault(stage.name, (stage.summary["path"], []))
+        warnings += stage.summary.get("warnings", [])
+    for name, (path, warnings) in found.items():
+        for line in warning_lines(path, warnings):
+            log.warning("%s", line)
+        write_warnings(out, name, path, warnings)
 
 
 def previous_rows(out: Path) -> tuple[list[dict], list[dict]]:

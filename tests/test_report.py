@@ -458,3 +458,101 @@ def test_a_merged_shot_shows_its_per_frame_plot_and_flicker_in_the_pareto(browse
         assert not errors, errors
     finally:
         page.close()
+
+
+# --------------------------------------------------------------------------------------------
+# The scene's warnings travel with the results
+# --------------------------------------------------------------------------------------------
+
+# A catmull-clark quad (drawn as its control cage) on a stage without metersPerUnit: two
+# warnings from the loader, whatever renders it.
+WARNED = """
+def Mesh "Floor"
+{
+    int[] faceVertexCounts = [4]
+    int[] faceVertexIndices = [0, 1, 2, 3]
+    point3f[] points = [(-3, -3, 0), (3, -3, 0), (3, 3, 0), (-3, 3, 0)]
+    uniform token subdivisionScheme = "catmullClark"
+}
+"""
+
+
+def test_warning_lines_give_the_count_the_first_few_and_info_for_the_rest():
+    from gipipe.io.scene_warnings import SHOWN, warning_lines
+
+    assert warning_lines("a/s.usda", []) == []
+    many = [f"w{i}" for i in range(SHOWN + 4)] + ["w0"]      # repeated ones count once
+    lines = warning_lines("a/s.usda", many)
+    assert lines[0].startswith(f"s.usda: {SHOWN + 4} scene warnings")
+    assert lines[1:-1] == [f"  w{i}" for i in range(SHOWN)]
+    assert lines[-1] == "  ... and 4 more: gipipe info a/s.usda"
+
+
+def _warned_stage(folder: Path) -> Path:
+    from conftest import stage_text
+
+    stage = folder / "warned.usda"
+    stage.write_text(stage_text(WARNED, meta='defaultPrim = "World"\n    upAxis = "Y"'))
+    return stage
+
+
+def _score_warned(stage: Path, out: Path) -> int:
+    return main(["score", str(stage), "--backends", _scored_backends()[0], "--resolution", "8x8",
+                 "--spp", "2", "--no-flip", "--out", str(out)])
+
+
+@needs_reference
+def test_render_and_score_print_the_warnings_once_and_store_them(tmp_path, caplog, capsys):
+    from gipipe.io.scene_warnings import read_warnings
+    from gipipe.scene import load_stage
+
+    stage, out = _warned_stage(tmp_path), tmp_path / "out"
+    expected = load_stage(stage).warnings
+    assert len(expected) >= 2
+    caplog.set_level("INFO", logger="gipipe")
+    assert main(["render", str(stage), "--backend", _scored_backends()[0], "--resolution", "8x8",
+                 "--out", str(tmp_path / "render")]) == 0
+    assert read_warnings(tmp_path / "render", "warned") == expected
+    caplog.clear()
+    assert _score_warned(stage, out) == 0
+    messages = [r.getMessage() for r in caplog.records]
+    assert [m for m in messages if "scene warnings" in m] == [
+        f"warned.usda: {len(expected)} scene warnings (they qualify its images and numbers):"]
+    assert all(f"  {w}" in messages for w in expected)
+    assert read_warnings(out, "warned") == expected        # DIR/<stage>/warnings.json
+    # A broken warnings file: the report is one line naming it, exit 2.
+    (out / "warned" / "warnings.json").write_text('{"warnings": "not a list"}')
+    capsys.readouterr()
+    assert main(["report", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and str(out / "warned" / "warnings.json") in err
+
+
+@pytest.fixture(scope="module")
+def warned_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("warned")
+    assert _score_warned(_warned_stage(root), root / "out") == 0
+    assert main(["report", str(root / "out")]) == 0
+    return root / "out"
+
+
+@needs_browser
+@needs_reference
+def test_the_report_shows_the_scene_warnings_in_the_stage_section(browser, warned_dir):
+    from gipipe.io.scene_warnings import read_warnings
+
+    expected = read_warnings(warned_dir, "warned")
+    assert expected
+    page = Page(browser, warned_dir)
+    try:
+        section = "section.stage[data-stage='warned']"
+        page.page.locator(section).scroll_into_view_if_needed()
+        page.page.wait_for_selector(f"{section} details.warnings")
+        shown = page.js("""s => [document.querySelector(`${s} details.warnings summary`)
+            .textContent, Array.from(document.querySelectorAll(`${s} details.warnings li`))
+            .map(li => li.textContent)]""", section)
+        assert shown[0].startswith(f"{len(expected)} scene warnings") and shown[1] == expected
+        errors = [m for m in page.messages if m.split(":")[0] in ("error", "pageerror")]
+        assert not errors, errors
+    finally:
+        page.close()

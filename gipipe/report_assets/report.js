@@ -187,6 +187,15 @@ function fillStage(box, stage) {
   box.append(el("p", { class: "dim" },
     `${stage.width}x${stage.height} px; reference ${fmt(stage.reference_spp)} spp, relative standard error per AOV: ${noise}`));
   for (const note of stage.notes || []) box.append(el("p", { class: "dim" }, note));
+  const warnings = stage.warnings || [];
+  if (warnings.length) {   // the scene's warnings qualify every number below
+    const list = el("details", { class: "warnings", open: warnings.length <= 3 ? "" : null }, el("summary", {},
+      `${warnings.length} scene warning${warnings.length > 1 ? "s" : ""} (what the images depart from in the stage)`));
+    const items = el("ul", {});
+    for (const warning of warnings) items.append(el("li", {}, warning));
+    list.append(items);
+    box.append(list);
+  }
   const runsByLabel = new Map(stage.runs.map((r) => [runLabel(r), r]));
   for (const aov of stage.aovs) {
     box.append(el("h3", {}, aov));
