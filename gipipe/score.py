@@ -1025,7 +1025,7 @@ def run_score(stages, options: ScoreOptions, console=None) -> ScoreSummary:
         else:
             rankings += stage_rankings(out, stage.name, stage.records, options.reference_preset,
                                        found["regions"], found["reference_spp"])
-    record_warnings(out, batch.stages)
+    record_warnings(out, batch.stages, console)
     for name, frames in shots.items():
         frames.sort(key=lambda done: done[0].summary["time"])
         all_rows += shot_rows(out, name, frames, options)
@@ -1045,10 +1045,12 @@ def run_score(stages, options: ScoreOptions, console=None) -> ScoreSummary:
                         batch.workers)
 
 
-def record_warnings(out: Path, stages) -> None:
-    """Each scored stage's scene warnings (over its frames, each once): printed once and
-    written to ``DIR/<stage>/warnings.json`` (`gipipe.io.scene_warnings`), which the report
-    shows. stages: `gipipe.jobs.StageDone` of the batch."""
+def record_warnings(out: Path, stages, console) -> None:
+    """Each scored stage's scene warnings (over its frames, each once): printed once on
+    ``console`` (the score's own output, so a caller that quiets it, as tune does for its
+    trials, quiets them too) and written to ``DIR/<stage>/warnings.json``
+    (`gipipe.io.scene_warnings`), which the report shows. stages: `gipipe.jobs.StageDone` of
+    the batch."""
     from gipipe.io.scene_warnings import warning_lines, write_warnings
 
     found: dict[str, tuple[str, list[str]]] = {}
@@ -1057,7 +1059,7 @@ def record_warnings(out: Path, stages) -> None:
         warnings += stage.summary.get("warnings", [])
     for name, (path, warnings) in found.items():
         for line in warning_lines(path, warnings):
-            log.warning("%s", line)
+            console.print(f"gipipe: {line}", markup=False, highlight=False, soft_wrap=True)
         write_warnings(out, name, path, warnings)
 
 

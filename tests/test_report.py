@@ -513,12 +513,14 @@ def test_render_and_score_print_the_warnings_once_and_store_them(tmp_path, caplo
     assert main(["render", str(stage), "--backend", _scored_backends()[0], "--resolution", "8x8",
                  "--out", str(tmp_path / "render")]) == 0
     assert read_warnings(tmp_path / "render", "warned") == expected
-    caplog.clear()
+    assert f"warned.usda: {len(expected)} scene warnings" in caplog.text
+    capsys.readouterr()
     assert _score_warned(stage, out) == 0
-    messages = [r.getMessage() for r in caplog.records]
-    assert [m for m in messages if "scene warnings" in m] == [
-        f"warned.usda: {len(expected)} scene warnings (they qualify its images and numbers):"]
-    assert all(f"  {w}" in messages for w in expected)
+    lines = capsys.readouterr().err.splitlines()
+    count = f"gipipe: warned.usda: {len(expected)} scene warnings"
+    assert [m for m in lines if "scene warnings" in m] == [
+        f"{count} (they qualify its images and numbers):"]
+    assert all(f"gipipe:   {w}" in lines for w in expected)
     assert read_warnings(out, "warned") == expected        # DIR/<stage>/warnings.json
     # A broken warnings file: the report is one line naming it, exit 2.
     (out / "warned" / "warnings.json").write_text('{"warnings": "not a list"}')
