@@ -253,7 +253,7 @@ class ScoreOptions:
     overrides: dict[str, dict] | None = None  # backend -> settings fields over its preset (API)
     until_resolved: bool = False  # double the reference's spp until every pair is decided
     time_budget_s: float | None = None   # --until-resolved: reference seconds per stage
-    frames: str | None = None     # --frames START:END[:STEP]: every stage as this shot
+    frames: str | None = None     # --frames START:END[:STEP] or stage (None: one frame)
     merge: bool = False           # --merge: keep DIR's rows of stages this batch does not score
 
 

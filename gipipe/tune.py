@@ -229,8 +229,8 @@ def trial_label(backend, values: dict) -> str:
 class TuneOptions:
     """``gipipe tune``'s options (docs/tuning.md). budget_ms: mean time per frame allowed
     (None: any); fields: the tuned fields (None: all of `search_space`); frames: ``--frames``
-    (`gipipe.shot`; None: a stage whose time range animates something is a shot, any other one
-    frame); max_flicker: the mean AO flicker over the shots allowed (None: any)."""
+    (`gipipe.shot`: START:END[:STEP] or ``stage``; None: every stage is one frame);
+    max_flicker: the mean AO flicker over the shots allowed (None: any)."""
 
     out: Path
     backend: str
