@@ -236,6 +236,11 @@ UntilOpt = typer.Option(False, "--until-resolved",
                         help="Start the reference at 16 spp (or --spp) and double it until every "
                              "ranked pair is decided or the time budget runs out; a rerun "
                              "resumes from the recorded rounds (docs/scoring.md).")
+SkipUnavailableOpt = typer.Option(
+    False, "--skip-unavailable",
+    help="Leave out what cannot be scored (an unknown backend or preset, a backend in "
+         "--backends that produces none of a stage's effects, a stage that does not load) and "
+         "list it in the summary. Default: exit 2 naming it, before anything renders.")
 TimeBudgetOpt = typer.Option(
     None, "--time-budget", metavar="S",
     help="With --until-resolved: reference render seconds per stage (default 600).")
@@ -286,7 +291,8 @@ def score(stages: list[Path] = typer.Argument(..., help="USD stages or folders o
                                           "for stages this command does not score (a stage "
                                           "scored again replaces its own), so batches at "
                                           "different resolutions share one folder and report."),
-          until: bool = UntilOpt, time_budget: Optional[float] = TimeBudgetOpt):
+          until: bool = UntilOpt, time_budget: Optional[float] = TimeBudgetOpt,
+          skip_unavailable: bool = SkipUnavailableOpt):
     """Score backends against the reference: OUT/metrics.csv, error EXRs and heat maps.
 
     Rerunning the same command resumes: finished jobs are not recomputed."""
@@ -311,7 +317,7 @@ def score(stages: list[Path] = typer.Argument(..., help="USD stages or folders o
                            scheduler=scheduler, flip=flip, seed=seed,
                            reference_materials=_reference_materials(reference_materials),
                            until_resolved=until, time_budget_s=time_budget, frames=frames,
-                           merge=merge)
+                           merge=merge, skip_unavailable=skip_unavailable)
     summary = run_score(stages, options)
     print_summary(summary)
     raise typer.Exit(summary.exit_code)
@@ -331,7 +337,8 @@ def sweep(stages: list[Path] = typer.Argument(..., help="USD stages or folders o
               None, "--preset", metavar="FILE.toml",
               help="Also sweep this preset file (docs/tuning.md) with its backend's built-in "
                    "presets; repeatable."),
-          until: bool = UntilOpt, time_budget: Optional[float] = TimeBudgetOpt):
+          until: bool = UntilOpt, time_budget: Optional[float] = TimeBudgetOpt,
+          skip_unavailable: bool = SkipUnavailableOpt):
     """Accuracy vs time: every preset, the reference at 1, 4, 16... spp; pareto.csv + plots."""
     from gipipe.presets import is_preset_file, score_presets
     from gipipe.score import ScoreOptions, default_backends, print_summary
@@ -356,10 +363,11 @@ def sweep(stages: list[Path] = typer.Argument(..., help="USD stages or folders o
                            scheduler=scheduler, flip=flip,
                            reference_materials=_reference_materials(reference_materials),
                            until_resolved=until, time_budget_s=time_budget,
-                           frames=frames)
+                           frames=frames, skip_unavailable=skip_unavailable)
     result = run_sweep(stages, options)
     print_summary(result.score)
-    typer.echo(f"{result.pareto_csv} ({len(result.plots)} plot files in {out / 'plots'})")
+    if result.pareto_csv is not None:
+        typer.echo(f"{result.pareto_csv} ({len(result.plots)} plot files in {out / 'plots'})")
     raise typer.Exit(result.score.exit_code)
 
 
@@ -503,9 +511,12 @@ def main(argv: list[str] | None = None) -> int:
     """Console entry point: one-line errors with exit code 2, never a traceback."""
     logging.basicConfig(level=os.environ.get("GIPIPE_LOG", "INFO"), format="gipipe: %(message)s",
                         stream=sys.stderr)
+    from gipipe.progress import once_per_run
+
     try:
         # Without standalone mode click returns (not raises) the code of a `typer.Exit`.
-        code = app(args=argv, standalone_mode=False)
+        with once_per_run(logging.getLogger("gipipe")):
+            code = app(args=argv, standalone_mode=False)
         if isinstance(code, int):
             return code
     except GipipeError as exc:

@@ -248,7 +248,7 @@ def run_local(paths, open_graph: Callable[[Path], StageGraph], progress,
     """Run every stage's graph in this process. ``drive(graph, run_jobs)``, when given, runs a
     stage's jobs instead of one ``run_jobs(graph.jobs())`` (``--until-resolved`` runs rounds)."""
     batch = Batch()
-    task = progress.add_task("stages", total=len(paths))
+    task = progress.add_task("stages", total=len(paths), unit="stages")
     for path in paths:
         progress.update(task, description=f"score {Path(path).name}")
         try:
@@ -278,7 +278,7 @@ def run_local(paths, open_graph: Callable[[Path], StageGraph], progress,
 
 def _run_jobs_local(graph: StageGraph, jobs: list[JobId], path, batch: Batch, progress) -> None:
     """Run ``jobs``: first those no other process holds, then wait for the rest."""
-    job_task = progress.add_task(f"  {graph.name}", total=len(jobs))
+    job_task = progress.add_task(f"  {graph.name}", total=len(jobs), unit="jobs")
     deferred = []
     for blocking in (False, True):
         for job in (jobs if not blocking else deferred):
@@ -409,7 +409,7 @@ def run_dask(client, paths: list[str], open_graph, out: Path, progress, label: s
         made = bool(result["ran"] or (fresh and result.get("record") is not None))
         batch.ran, batch.skipped = batch.ran + made, batch.skipped + (not made)
 
-    bar = progress.add_task(f"score on {label}", total=len(paths))
+    bar = progress.add_task(f"score on {label}", total=len(paths), unit="jobs")
     first = []
     for path in paths:
         root = client.submit(root_task, open_graph, path, priority=ROOT_PRIORITY,

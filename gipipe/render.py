@@ -94,16 +94,24 @@ def render_stage(stage: str | Path, backend_name: str, out: str | Path, *, prese
 
     if time is not None and shot_frames is not None:
         raise GipipeError("--time and --frames: give one (a time code, or a shot's frames)")
+    from rich.console import Console
+
+    from gipipe.progress import batch_progress
+
     shot = None if time is not None else stage_shot(stage, shot_frames)
-    if shot is None:
-        return _render_frame(stage, backend_name, out, preset, resolution, camera, time, None,
-                             overrides)
-    scene_name = None
-    for t, label in zip(shot.times, shot.labels):
-        folder = _render_frame(stage, backend_name, out, preset, resolution, camera, t, label,
-                               overrides)
-        scene_name = folder.parent.parent.parent.name
-    return output_dir(out, scene_name, backend_name, preset)
+    frames = [(time, None)] if shot is None else list(zip(shot.times, shot.labels))
+    scene_name = folder = None
+    # Progress per frame: without a terminal a line every GIPIPE_PROGRESS_INTERVAL seconds, so
+    # a long render (a bake, a reference) shows in a CI log that it is alive.
+    with batch_progress(Console(stderr=True)) as progress:
+        task = progress.add_task(f"render {Path(stage).name} {backend_name}/{preset}",
+                                 total=len(frames), unit="frames")
+        for t, label in frames:
+            folder = _render_frame(stage, backend_name, out, preset, resolution, camera, t,
+                                   label, overrides)
+            scene_name = folder.parent.parent.parent.name
+            progress.advance(task)
+    return folder if shot is None else output_dir(out, scene_name, backend_name, preset)
 
 
 def _render_frame(stage, backend_name: str, out, preset: str, resolution, camera, time,
@@ -111,6 +119,8 @@ def _render_frame(stage, backend_name: str, out, preset: str, resolution, camera
     """One frame of `render_stage`: load the stage at ``time``, render, write (under
     ``frame``, a shot's frame label, when given)."""
     scene = load_stage(stage, time=time, camera=camera, resolution=resolution)
+    if not scene.effects.requested & get_backend(backend_name).effects:   # before rendering
+        raise StageError(scene.path, no_effects_message(scene, backend_name))
     if "output_dir" in get_backend(backend_name).Settings.names():
         overrides.setdefault("output_dir", str(out))  # e.g. bake: lightmaps beside the AOVs
     settings = get_backend(backend_name).settings_for(preset, scene, **overrides)

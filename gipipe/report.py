@@ -76,12 +76,15 @@ def _finite_or_none(value):
 def build_report(folder: str | Path) -> Path:
     """Write ``folder``/report.html and ``folder``/report/; returns the page's path.
 
-    Needs ``folder``/metrics.csv (`GipipeError` naming it when absent or malformed)."""
+    Needs ``folder``/metrics.csv with rows (`GipipeError` naming it when absent, empty or
+    malformed)."""
     root = Path(folder)
     csv_path = root / "metrics.csv"
     if not csv_path.exists():
         raise GipipeError(f"{csv_path}: not found; run gipipe score or sweep with --out {root}")
     rows = read_metrics(csv_path)
+    if not rows:   # an empty report would pass for a run that scored nothing
+        raise GipipeError(f"{csv_path}: no metric rows; nothing was scored into {root}")
     assets = root / "report"
     for name in ASSETS:
         text = resources.files("gipipe.report_assets").joinpath(name).read_text()

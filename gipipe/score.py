@@ -62,7 +62,7 @@ import numpy as np
 from gipipe import __version__
 from gipipe import metrics as M
 from gipipe.backends.base import RenderResult
-from gipipe.errors import BackendUnavailable, GipipeError
+from gipipe.errors import BackendUnavailable, GipipeError, StageError
 from gipipe.io.csv import write_metrics
 from gipipe.io.outputs import NOISE_BACKEND, REFERENCE, output_dir, safe_name, write_png
 from gipipe.jobs import (JOBS_DIR, Batch, JobId, job_key, job_lock, read_record, run_local,
@@ -254,11 +254,13 @@ class ScoreOptions:
     time_budget_s: float | None = None   # --until-resolved: reference seconds per stage
     frames: str | None = None     # --frames START:END[:STEP]: every stage as this shot
     merge: bool = False           # --merge: keep DIR's rows of stages this batch does not score
+    # --skip-unavailable: leave out (and list) what `check_requests` refuses instead of exit 2
+    skip_unavailable: bool = False
 
 
 @dataclass
 class ScoreSummary:
-    metrics_csv: Path
+    metrics_csv: Path | None      # None: no row to write (every stage failed)
     rows: list[dict]
     failures: list[str]
     unresolved: list[str]
@@ -271,6 +273,7 @@ class ScoreSummary:
     # stage -> wall seconds this process spent in reference renders (0 for cache reads)
     reference_seconds: dict[str, float] = field(default_factory=dict)
     workers: dict = field(default_factory=dict)   # --scheduler: JobId -> the worker that ran it
+    skipped: list[str] = field(default_factory=list)   # --skip-unavailable: what was left out
 
     @property
     def exit_code(self) -> int:
@@ -304,6 +307,87 @@ def default_backends() -> tuple[str, ...]:
     from gipipe.backends.registry import available_backends
 
     return tuple(sorted(n for n in available_backends() if n != REFERENCE))
+
+
+def requested_presets(options: ScoreOptions, backend: str) -> tuple[str, ...]:
+    """The presets a batch scores of ``backend``: ``options.presets``' (sweep, preset files),
+    else ``options.preset`` (default "default")."""
+    if options.presets and backend in options.presets:
+        return tuple(options.presets[backend])
+    return (options.preset or "default",)
+
+
+def check_requests(stages, options: ScoreOptions) -> tuple[list, ScoreOptions, list[str]]:
+    """Every request of a score or sweep that cannot be honoured, found before anything renders:
+    returns (the batch units, the options without what was left out, one line per request left
+    out).
+
+    Checked: each backend named in ``options.backends`` exists and has the presets asked of it
+    (a preset file's label counts); each stage opens and loads; each named backend produces one
+    of the effects each stage asks for. A request that fails is a `GipipeError` naming it (exit
+    2), or, with ``options.skip_unavailable``, left out with a line saying so. Backends nobody
+    named (the default set) that lack the preset or produce none of a stage's effects are left
+    out by `StageJobs.jobs`, one log line each; a ``--preset`` that no backend has is an error.
+    With ``options.scheduler`` the stages are not opened here (the workers read them; the client
+    need not see them): a stage the workers cannot read fails as a job."""
+    from gipipe.backends.registry import available_backends, get_backend
+    from gipipe.render import no_effects_message
+    from gipipe.scene import load_stage
+    from gipipe.shot import shot_units
+
+    skipped: list[str] = []
+
+    def refuse(message: str) -> None:
+        if not options.skip_unavailable:
+            raise GipipeError(message)
+        skipped.append(message)
+
+    named = options.backends is not None
+    known = available_backends()
+    backends = []
+    for name in dict.fromkeys(options.backends or default_backends()):
+        if name in known:
+            backends.append(name)
+        else:
+            refuse(f"--backends: unknown backend {name!r}; available: "
+                   f"{', '.join(sorted(known))}")
+    scored = []   # backends with at least one of their presets
+    for name in backends:
+        backend = get_backend(name)
+        wanted = requested_presets(options, name)
+        missing = [p for p in wanted if p not in backend.presets
+                   and (options.preset_files or {}).get(name, {}).get(p) is None]
+        if missing and named:
+            refuse(f"backend {name} has no preset {missing[0]!r} (presets: "
+                   f"{', '.join(backend.presets)})")
+        if len(missing) < len(wanted):
+            scored.append(name)
+    if options.preset and not scored and backends:
+        raise GipipeError(f"--preset {options.preset!r}: none of the backends "
+                          f"{', '.join(backends)} has it (gipipe backends lists their presets)")
+    units = shot_units(expand_stages(stages), options.frames)
+    if not options.scheduler:
+        usable: dict[str, bool] = {}
+        for unit in units:
+            if str(unit) in usable:
+                continue
+            try:
+                scene = load_stage(Path(unit), time=getattr(unit, "time", None),
+                                   resolution=options.resolution)
+            except GipipeError as exc:
+                text = str(exc)
+                refuse(text if text.startswith(str(unit)) else f"{unit}: {text}")
+                usable[str(unit)] = False
+                continue
+            usable[str(unit)] = True
+            for name in scored if named else ():
+                if not scene.effects.requested & get_backend(name).effects:
+                    refuse(f"{unit}: {no_effects_message(scene, name)}")
+        units = [unit for unit in units if usable[str(unit)]]
+    if not units or (named and not scored):
+        raise GipipeError("nothing left to score: " + "; ".join(skipped))
+    return units, dataclasses.replace(options, backends=tuple(backends) if named else None), \
+        skipped
 
 
 def is_monte_carlo(backend) -> bool:
@@ -641,21 +725,27 @@ class StageJobs:
         jobs = [JobId(self.name, NOISE_BACKEND, self.options.reference_preset, self.frame)]
         jobs += [JobId(self.name, REFERENCE, f"spp{n}", self.frame)
                  for n in self.options.reference_spps]
+        # A named backend that cannot be scored is refused before any render (`check_requests`);
+        # here it is only met on a Dask worker, or left out with --skip-unavailable.
+        refuse = self.options.backends is not None and not self.options.skip_unavailable
         for name in self.options.backends or default_backends():
             backend = get_backend(name)
             if not self.scene.effects.requested & backend.effects:
                 from gipipe.render import no_effects_message
 
-                log.info("%s: %s; skipped", self.name, no_effects_message(self.scene, name))
+                if refuse:
+                    raise StageError(self.path, no_effects_message(self.scene, name))
+                if self.options.backends is None:   # a named one is in the summary's skips
+                    log.info("%s: %s; skipped", self.name, no_effects_message(self.scene, name))
                 continue
-            if self.options.presets and name in self.options.presets:
-                presets = self.options.presets[name]
-            else:
-                presets = (self.options.preset or "default",)
-            for preset in presets:
+            for preset in requested_presets(self.options, name):
                 if preset not in backend.presets and self._preset_values(name, preset) is None:
-                    log.warning("%s: backend %s has no preset %r; skipped (presets: %s)",
-                                self.name, name, preset, ", ".join(backend.presets))
+                    if refuse:
+                        raise GipipeError(f"backend {name} has no preset {preset!r} "
+                                          f"(presets: {', '.join(backend.presets)})")
+                    if self.options.backends is None:
+                        log.warning("%s: backend %s has no preset %r; skipped (presets: %s)",
+                                    self.name, name, preset, ", ".join(backend.presets))
                     continue
                 jobs.append(JobId(self.name, name, preset, self.frame))
         return jobs
@@ -965,14 +1055,14 @@ def run_score(stages, options: ScoreOptions, console=None) -> ScoreSummary:
     the Dask cluster at ``options.scheduler`` (`gipipe.distributed.run_on_cluster`; without it
     Dask is never imported)."""
     from rich.console import Console
-    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
-                               TimeElapsedColumn)
 
-    from gipipe.shot import ShotFrame, shot_units
+    from gipipe.progress import batch_progress
+    from gipipe.shot import ShotFrame
 
     console = console or Console(stderr=True)
-    # A shot is one unit (one graph: its reference, then its jobs) per frame (`gipipe.shot`).
-    paths = shot_units(expand_stages(stages), options.frames)
+    # A shot is one unit (one graph: its reference, then its jobs) per frame (`gipipe.shot`);
+    # every request the batch cannot honour is refused (or left out) before anything renders.
+    paths, options, skipped = check_requests(stages, options)
     if options.until_resolved and any(isinstance(p, ShotFrame) for p in paths):
         raise GipipeError("--until-resolved: scores single frames; this batch has a shot "
                           "(--frames, or a stage whose time range animates something)")
@@ -990,8 +1080,7 @@ def run_score(stages, options: ScoreOptions, console=None) -> ScoreSummary:
     def drive_until_resolved(stage: StageJobs, run_jobs) -> None:
         ranked[stage.name], rounds[stage.name] = until_resolved(stage, run_jobs, console)
 
-    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                  TimeElapsedColumn(), console=console, transient=True) as progress:
+    with batch_progress(console) as progress:
         if options.scheduler:
             from gipipe.distributed import run_on_cluster
 
@@ -1030,16 +1119,18 @@ def run_score(stages, options: ScoreOptions, console=None) -> ScoreSummary:
         scored = {stage.name for stage in batch.stages}
         all_rows += [r for r in previous[0] if r["stage"] not in scored]
         rankings += [r for r in previous[1] if r["stage"] not in scored]
-    csv_path = write_metrics(out / "metrics.csv", all_rows)
-    if not options.until_resolved:
-        decide_rankings(rankings)
-    rankings_csv = write_rankings(out / "rankings.csv", rankings)
+    csv_path = rankings_csv = None   # no rows (every stage failed): no empty metrics.csv
+    if all_rows:
+        csv_path = write_metrics(out / "metrics.csv", all_rows)
+        if not options.until_resolved:
+            decide_rankings(rankings)
+        rankings_csv = write_rankings(out / "rankings.csv", rankings)
     # a job failing in every --until-resolved round is one line
     return ScoreSummary(csv_path, all_rows, list(dict.fromkeys(batch.failures)),
                         unresolved_pairs(all_rows), batch.ran, batch.skipped,
                         batch.input_errors, rankings, rankings_csv, rounds,
                         {s.name: s.summary["reference_seconds"] for s in batch.stages},
-                        batch.workers)
+                        batch.workers, skipped)
 
 
 def previous_rows(out: Path) -> tuple[list[dict], list[dict]]:
@@ -1323,6 +1414,11 @@ def print_summary(summary: ScoreSummary, console=None) -> None:
         console.print(f"[yellow]note[/]: MSE standard error over {RESOLVED_REL_STDERR:.0%} of the "
                       "value (more --spp to quote these errors): "
                       + escape(", ".join(summary.unresolved)))
+    for line in summary.skipped:
+        console.print(f"[yellow]skipped[/] (--skip-unavailable): {escape(line)}",
+                      soft_wrap=True)
     console.print(f"{len(summary.rows)} rows, {summary.jobs_run} jobs run, "
-                  f"{summary.jobs_skipped} reused: {escape(str(summary.metrics_csv))}"
+                  f"{summary.jobs_skipped} reused: "
+                  + (escape(str(summary.metrics_csv)) if summary.metrics_csv else
+                     "nothing scored, no metrics.csv written")
                   + (f", {escape(str(summary.rankings_csv))}" if summary.rankings_csv else ""))

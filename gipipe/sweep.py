@@ -51,7 +51,7 @@ FLICKER_MARKER_AREA = 400.0   # points^2 of the marker of a plot's most flickeri
 @dataclass
 class SweepSummary:
     score: ScoreSummary
-    pareto_csv: Path
+    pareto_csv: Path | None   # None: nothing was scored
     plots: list[Path]
 
 
@@ -211,16 +211,18 @@ def _ideal_reference_line(ax, reference_points: list[dict], metric: str,
 def run_sweep(stages, options: ScoreOptions, console=None) -> SweepSummary:
     """Score every preset of every backend (and ``options.preset_files``) plus the reference
     ladder; write pareto.csv, plots."""
-    from gipipe.backends.registry import get_backend
+    from gipipe.backends.registry import available_backends, get_backend
     from gipipe.score import default_backends
 
     backends = options.backends or default_backends()
-    presets = {name: tuple(get_backend(name).presets) for name in backends}
+    # an unknown name is left to run_score, which refuses it before any render (or skips it)
+    presets = {name: tuple(get_backend(name).presets) for name in backends
+               if name in available_backends()}
     for name, files in (options.preset_files or {}).items():   # --preset FILE.toml
         presets[name] = presets.get(name, ()) + tuple(files)
     reference = get_backend(REFERENCE)
     spp = options.spp or reference.settings_for(options.reference_preset).to_dict().get("spp", 1)
-    options = ScoreOptions(out=options.out, backends=tuple(backends), preset=None,
+    options = ScoreOptions(out=options.out, backends=options.backends, preset=None,
                            resolution=options.resolution, spp=options.spp,
                            reference_preset=options.reference_preset,
                            edge_band_px=options.edge_band_px, presets=presets,
@@ -229,8 +231,11 @@ def run_sweep(stages, options: ScoreOptions, console=None) -> SweepSummary:
                            scheduler=options.scheduler, flip=options.flip,
                            reference_materials=options.reference_materials,
                            until_resolved=options.until_resolved,
-                           time_budget_s=options.time_budget_s, frames=options.frames)
+                           time_budget_s=options.time_budget_s, frames=options.frames,
+                           skip_unavailable=options.skip_unavailable)
     summary = run_score(stages, options, console)
+    if not summary.rows:   # every stage failed: no empty pareto.csv either
+        return SweepSummary(summary, None, [])
     points = pareto_points(summary.rows)
     out = Path(options.out)
     pareto_csv = write_pareto(out / "pareto.csv", points)
