@@ -432,16 +432,20 @@ def test_report_is_offline_and_every_image_exists(swept):
 
 
 @needs_reference
-def test_a_bad_stage_is_one_line_exit_2_and_the_others_still_score(tmp_path, capsys):
+def test_a_bad_stage_is_one_line_exit_2_and_the_others_score_only_when_skipped(tmp_path,
+                                                                              capsys):
     bad = tmp_path / "garbage.usda"
     bad.write_bytes(b"#usda 1.0\n(\n this is not usd \x00\xff")
     out = tmp_path / "out"
-    code = main(["score", str(bad), str(STAGES / "lone_plane.usda"), "--backends",
-                 _realtime_backends()[0], "--resolution", "16x16", "--spp", "2",
-                 "--out", str(out)])
-    assert code == 2
+    args = ["score", str(bad), str(STAGES / "lone_plane.usda"), "--backends",
+            _realtime_backends()[0], "--resolution", "16x16", "--spp", "2", "--out", str(out)]
+    assert main(args) == 2   # refused before anything renders
     err = capsys.readouterr().err
     assert [line for line in err.splitlines() if "garbage.usda" in line]
+    assert not out.exists()
+    assert main(args + ["--skip-unavailable"]) == 0
+    err = capsys.readouterr().err
+    assert [line for line in err.splitlines() if "garbage.usda" in line and "skipped" in line]
     assert {r["stage"] for r in read_metrics(out / "metrics.csv")} == {"lone_plane"}
 
 
