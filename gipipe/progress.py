@@ -160,12 +160,13 @@ class LineProgress:
         self._thread = threading.Thread(target=self._run, name="gipipe-progress", daemon=True)
         self._thread.start()
 
-    def stop(self) -> None:
-        """Stop the timer; a run that printed progress ends with one more line (its total)."""
+    def stop(self, finished: bool = True) -> None:
+        """Stop the timer; a run that printed progress and ``finished`` ends with one more line
+        (its total; a run that fails ends with its error line instead)."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join()
-        if self.lines:
+        if self.lines and finished:
             self.write()
 
 
@@ -186,8 +187,10 @@ def batch_progress(console, transient: bool = True):
     progress.start()
     try:
         yield progress
-    finally:
-        progress.stop()
+    except BaseException:
+        progress.stop(finished=False)
+        raise
+    progress.stop()
 
 
 class OncePerRun(logging.Filter):

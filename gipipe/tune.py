@@ -504,6 +504,7 @@ class _Search:
         self.options, self.console = options, console
         self.trials: dict[str, Trial] = {}   # key -> trial, in the order tried
         self.round = 0
+        self.progress = None   # (a `gipipe.progress.batch_progress`, its task): settings scored
 
     def trial(self, values: dict, phase: str) -> Trial | None:
         """The trial of ``values`` (an existing one, or a new one; None when the backend's
@@ -540,6 +541,10 @@ class _Search:
         start of the search when None)."""
         fresh = [t for t in candidates if not t.stage_errors]
         rendered = self.scorer.score(fresh)
+        if self.progress is not None:
+            progress, task = self.progress
+            progress.update(task, completed=sum(bool(t.stage_errors)
+                                                for t in self.trials.values()))
         for t in candidates:
             if not self.within_budget(t):
                 t.verdict = "over budget"
@@ -626,6 +631,7 @@ def run_tune(stages, options: TuneOptions, console=None) -> TuneResult:
 
     from gipipe import __version__
     from gipipe.presets import load_preset_file, write_preset_file
+    from gipipe.progress import batch_progress
 
     console = console or Console(stderr=True, width=160)
     backend, knobs, sources, check_sources = check_options(stages, options)
@@ -635,7 +641,12 @@ def run_tune(stages, options: TuneOptions, console=None) -> TuneResult:
     checks = ao_layers(check_sources, out, backend.name)
     search = _Search(backend, knobs, _Scorer(backend, paths, out / TRIALS_DIR, options), options,
                      console)
-    tuned = search.run()
+    # Settings scored of at most --max-evals (the search may stop sooner: the estimate of the
+    # time left is an upper bound).
+    with batch_progress(console) as progress:
+        search.progress = progress, progress.add_task(f"tune {backend.name}",
+                                                      total=options.max_evals, unit="settings")
+        tuned = search.run()
     trials = list(search.trials.values())
     resolution = "x".join(map(str, options.resolution)) if options.resolution else "stage's"
     budget = "none" if options.budget_ms is None else f"{options.budget_ms:g} ms"

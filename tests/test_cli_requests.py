@@ -203,3 +203,18 @@ def test_a_shot_render_without_a_terminal_logs_progress_per_frame(cli, tmp_path,
     progress = [line for line in err.splitlines() if line.startswith("gipipe: progress: ")]
     assert progress and progress[-1].startswith(f"gipipe: progress: render {WALK.name} "
                                                 f"{backend}/default 3/3 frames"), err
+
+
+@needs_reference
+def test_tune_without_a_terminal_logs_the_settings_scored(cli, tmp_path, monkeypatch):
+    tunable = registered_backends(lambda b: any(d.tune is not None for d in
+                                                b.Settings.declarations().values()))
+    if not tunable:
+        pytest.skip("no backend declares tuned settings")
+    backend = tunable[0]
+    monkeypatch.setenv("GIPIPE_PROGRESS_INTERVAL", "0.05")
+    code, _, err = cli("tune", WALL_FOOT, "--backend", backend, "--max-evals", "2",
+                       "--resolution", "8x8", "--spp", "2", "--out", tmp_path / "out")
+    assert code == 0, err
+    progress = [line for line in err.splitlines() if line.startswith("gipipe: progress: ")]
+    assert any(f"tune {backend} 2/2 settings" in line for line in progress), err
