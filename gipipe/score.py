@@ -231,8 +231,9 @@ def reference_rel_stderr(reference: RenderResult,
 @dataclass
 class ScoreOptions:
     """backends: names (default: every available one but the reference); preset: the preset
-    for every backend (default "default"; a backend without it is skipped); spp: samples per
-    pixel of the reference (default: its preset's)."""
+    for every backend (default "default"; a default backend without it is left out, a named one
+    refused: `check_requests`); spp: samples per pixel of the reference (default: its
+    preset's)."""
 
     out: Path
     backends: tuple[str, ...] | None = None
