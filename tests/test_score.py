@@ -526,9 +526,11 @@ def test_diffuse_only_backends_are_scored_against_a_diffuse_reference(usda, tmp_
 @needs_reference
 def test_a_stage_without_glossy_materials_renders_one_reference(usda, tmp_path, cli):
     stage = _panel_stage(usda, metallic=0.0, roughness=0.9)
-    code, _, _ = cli("score", stage, "--backends", _realtime_backends()[0], "--resolution",
-                     "8x8", "--spp", "4", "--no-flip", "--out", tmp_path)
-    assert code == 0
+    # a backend that produces the lit stage's direct light (one that does not is refused)
+    lit = registered_backends(lambda b: b.screen_space and "direct" in b.effects)[0]
+    code, _, err = cli("score", stage, "--backends", lit, "--resolution", "8x8", "--spp", "4",
+                       "--no-flip", "--out", tmp_path)
+    assert code == 0, err
     assert {r["reference_materials"] for r in read_metrics(tmp_path / "metrics.csv")} \
         == {"diffuse"}
     assert not (tmp_path / "stage" / "reference" / "default-diffuse").exists()
