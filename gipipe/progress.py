@@ -15,10 +15,10 @@ The estimate extrapolates the elapsed time from the fraction done: the outermost
 completed units plus the fraction of the innermost one (a stage two-thirds through its jobs
 counts two-thirds); before anything is done it says so rather than guess.
 
-`OncePerRun` is the logging filter `gipipe.cli.main` installs for one command: a line it has
-already logged word for word is not logged again (a shot's frames, a reference and its noise
-twin log the same lines), and the text in `ONCE_TEXTS` (the AO definition every reference
-render states) is written out in full the first time and referred to after that.
+`OncePerRun` is the logging filter `gipipe.cli.main` installs for one command: a line (below
+ERROR) it has already logged word for word is not logged again (a shot's frames, a reference
+and its noise twin log the same lines), and the text in `ONCE_TEXTS` (the AO definition every
+reference render states) is written out in full the first time and referred to after that.
 """
 from __future__ import annotations
 
@@ -194,8 +194,8 @@ def batch_progress(console, transient: bool = True):
 
 
 class OncePerRun(logging.Filter):
-    """Logs a line at INFO or below once per run, and `ONCE_TEXTS` in full once (module doc);
-    warnings and errors always pass."""
+    """Logs a line below ERROR once per run, and `ONCE_TEXTS` in full once (module doc);
+    errors always pass."""
 
     def __init__(self):
         super().__init__()
@@ -203,7 +203,7 @@ class OncePerRun(logging.Filter):
         self.texts: set[str] = set()
 
     def filter(self, record: logging.LogRecord) -> bool:
-        if record.levelno > logging.INFO:
+        if record.levelno >= logging.ERROR:
             return True
         message = record.getMessage()
         if message in self.lines:

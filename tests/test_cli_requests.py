@@ -218,3 +218,16 @@ def test_tune_without_a_terminal_logs_the_settings_scored(cli, tmp_path, monkeyp
     assert code == 0, err
     progress = [line for line in err.splitlines() if line.startswith("gipipe: progress: ")]
     assert any(f"tune {backend} 2/2 settings" in line for line in progress), err
+
+
+def test_the_estimate_extrapolates_the_fraction_done():
+    """One of two stages done and half of the second's jobs: three quarters done, so the time
+    left is a third of the time elapsed; nothing done yet: no estimate."""
+    from gipipe.progress import LineProgress, LineTask, clock
+
+    stages, jobs = LineTask("score", 2, 1, "stages"), LineTask("b: gtao", 6, 3, "jobs")
+    assert LineProgress.fraction([stages, jobs]) == pytest.approx(0.75)
+    assert LineProgress.fraction([LineTask("score", 2, 0), LineTask("a: ref", None)]) == 0
+    assert LineProgress.fraction([LineTask("score", 2, 2), LineTask("b", 6, 3)]) == 1
+    assert LineProgress.fraction([]) is None
+    assert (clock(7), clock(130), clock(3723)) == ("0:07", "2:10", "1:02:03")
