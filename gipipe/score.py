@@ -347,7 +347,10 @@ def check_requests(stages, options: ScoreOptions) -> tuple[list, ScoreOptions, l
     known = available_backends()
     backends = []
     for name in dict.fromkeys(options.backends or default_backends()):
-        if name in known:
+        if name == REFERENCE:
+            refuse(f"--backends {REFERENCE}: the reference is what every backend is scored "
+                   "against; every score renders it (its noise is the reference-noise rows)")
+        elif name in known:
             backends.append(name)
         else:
             refuse(f"--backends: unknown backend {name!r}; available: "

@@ -92,6 +92,12 @@ def test_an_unknown_backend_is_refused_before_the_reference_renders(refused, tmp
         assert "'nope'" in line and "available:" in line
 
 
+def test_the_reference_as_a_named_backend_is_refused(refused, tmp_path):
+    line = refused(tmp_path / "out", "score", WALL_FOOT, "--backends",
+                   f"reference,{_ao_backends()[0]}")
+    assert "--backends reference" in line
+
+
 def test_a_named_backend_without_the_stages_effects_is_refused(refused, tmp_path):
     others = _not_ao_backends()
     if not others:
