@@ -97,17 +97,27 @@ def render_stage(stage: str | Path, backend_name: str, out: str | Path, *, prese
 
     if time is not None and shot_frames is not None:
         raise GipipeError("--time and --frames: give one (a time code, or a shot's frames)")
+    from rich.console import Console
+
+    from gipipe.progress import batch_progress
+
     shot = None if time is not None else stage_shot(stage, shot_frames)
     warnings: list[str] = []   # the scene's, over every frame (`gipipe.io.scene_warnings`)
-    if shot is None:
-        folder = _render_frame(stage, backend_name, out, preset, resolution, camera, time, None,
-                               overrides, warnings)
-        scene_name = folder.parent.parent.name
-    else:
-        for t, label in zip(shot.times, shot.labels):
+    frames = [(time, None)] if shot is None else list(zip(shot.times, shot.labels))
+    folder = None
+    # Progress per frame: without a terminal a line every GIPIPE_PROGRESS_INTERVAL seconds, so
+    # a long render (a bake, a reference) shows in a CI log that it is alive.
+    with batch_progress(Console(stderr=True)) as progress:
+        task = progress.add_task(f"render {Path(stage).name} {backend_name}/{preset}",
+                                 total=len(frames), unit="frames")
+        for t, label in frames:
             folder = _render_frame(stage, backend_name, out, preset, resolution, camera, t,
                                    label, overrides, warnings)
-            scene_name = folder.parent.parent.parent.name
+            progress.advance(task)
+    if shot is None:
+        scene_name = folder.parent.parent.name
+    else:
+        scene_name = folder.parent.parent.parent.name
         folder = output_dir(out, scene_name, backend_name, preset)
     write_warnings(out, scene_name, stage, warnings)
     return folder
@@ -119,6 +129,8 @@ def _render_frame(stage, backend_name: str, out, preset: str, resolution, camera
     ``frame``, a shot's frame label, when given). The scene's warnings join ``warnings``; the
     first frame prints them (`warning_lines`)."""
     scene = load_stage(stage, time=time, camera=camera, resolution=resolution)
+    if not scene.effects.requested & get_backend(backend_name).effects:   # before rendering
+        raise StageError(scene.path, no_effects_message(scene, backend_name))
     if not warnings:
         for line in warning_lines(stage, scene.warnings):
             log.warning("%s", line)
