@@ -115,18 +115,26 @@ def configure(stage: Path = StageArg,
                   None, "--resolution", help="WxH in pixels to record on RenderSettings."),
               into: Optional[Path] = typer.Option(
                   None, "--into", help="Write a new layer that sublayers STAGE (STAGE stays "
-                                       "untouched) instead of editing STAGE in place."),
+                                       "untouched). This or --in-place is required."),
+              in_place: bool = typer.Option(
+                  False, "--in-place", help="Rewrite STAGE itself (its root layer) instead."),
               frame: bool = typer.Option(
-                  False, "--frame", help="Add a camera framing the stage's bounds (3/4 view, "
-                                         "clipping range from the bounds) and render with it; "
-                                         "for assets without a camera.")):
-    """Write gipipe's settings onto the stage's RenderSettings prim (created when absent)."""
-    from gipipe.configure import configure_stage
+                  False, "--frame", help="Add a camera that fits the visible geometry to the "
+                                         "frame (3/4 view, clipping range from its depths), "
+                                         "render with it and print it; for assets without "
+                                         "a camera.")):
+    """Write gipipe's settings onto the stage's RenderSettings prim (created when absent):
+    into a new layer (--into) or, only when asked, the stage itself (--in-place). Prints the
+    layer written, and with --frame the camera it made."""
+    from gipipe.configure import configure as configure_layer
 
     tokens = None if effects is None else [t.strip() for t in effects.split(",") if t.strip()]
-    written = configure_stage(stage, effects=tokens, ao_radius=ao_radius, camera=camera,
-                              resolution=parse_resolution(resolution), into=into, frame=frame)
-    typer.echo(str(written))
+    written = configure_layer(stage, effects=tokens, ao_radius=ao_radius, camera=camera,
+                              resolution=parse_resolution(resolution), into=into,
+                              in_place=in_place, frame=frame)
+    typer.echo(str(written.path))
+    if written.camera is not None:
+        typer.echo(written.camera.describe())
 
 
 @app.command()

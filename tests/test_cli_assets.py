@@ -30,12 +30,6 @@ def Mesh "Tower"
 """
 
 
-def _corners(bounds):
-    lo, hi = np.asarray(bounds)
-    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
-                     for z in (lo[2], hi[2])])
-
-
 @pytest.mark.parametrize("up", ["Y", "Z"])
 def test_configure_frame_writes_a_camera_that_frames_the_bounds(usda, cli, tmp_path, up):
     stage = usda(GROUND, camera=False,
@@ -46,9 +40,9 @@ def test_configure_frame_writes_a_camera_that_frames_the_bounds(usda, cli, tmp_p
     scene = load_stage(layer)
     cam = scene.camera
     assert cam.path == "/GipipeFrame/Camera" and cam.resolution == (64, 48)
-    # Every corner of the bounds is in front of the camera, inside the clipping range and the
+    # Every corner of the geometry is in front of the camera, inside the clipping range and the
     # window (x / -z within [left, right], y / -z within [bottom, top]).
-    p = _corners(scene.bounds) @ cam.world_to_camera[:3, :3].T + cam.world_to_camera[:3, 3]
+    p = scene.triangles().positions @ cam.world_to_camera[:3, :3].T + cam.world_to_camera[:3, 3]
     depth = -p[:, 2]
     assert np.all(depth > cam.near) and np.all(depth < cam.far)
     left, right, bottom, top = cam.window
@@ -84,7 +78,8 @@ def test_a_failed_configure_leaves_no_file_behind(usda, cli, tmp_path):
     assert code == 2 and "NoSuchCamera" in err
     assert not layer.exists()
     assert not [p for p in tmp_path.rglob(".layer.usda*")]   # no temporary either
-    code, _, err = cli("configure", stage, "--camera", "/World/NoSuchCamera", "--effects", "ao")
+    code, _, err = cli("configure", stage, "--camera", "/World/NoSuchCamera", "--effects", "ao",
+                       "--in-place")
     assert code == 2
     assert stage.read_bytes() == before                       # in place: the file unchanged
     # A configure that succeeds, then one that fails, keeps the first layer as written.
@@ -258,7 +253,7 @@ def test_configure_in_place_keeps_relative_sublayers_and_frames_through_them(usd
     top = tmp_path / "parts" / "top.usda"
     top.write_text('#usda 1.0\n(\n    defaultPrim = "World"\n    upAxis = "Y"\n'
                    '    subLayers = [@./base.usda@]\n)\n')
-    code, _, err = cli("configure", top, "--frame", "--effects", "ao")
+    code, _, err = cli("configure", top, "--frame", "--effects", "ao", "--in-place")
     assert code == 0, err
     text = top.read_text()
     assert "@./base.usda@" in text and str(base.parent) not in text

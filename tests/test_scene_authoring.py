@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from gipipe.configure import FRAME_FILL
 from gipipe.scene import load_stage
 
 SCENE = """
@@ -46,7 +47,7 @@ def test_configure_in_place_creates_render_settings(usda, cli):
     before = load_stage(path, camera="/World/Camera")
     assert before.effects.source == "inferred"
     code, out, err = cli("configure", path, "--effects", "ao,direct", "--ao-radius", "0.75",
-                         "--camera", "/World/Other", "--resolution", "64x32")
+                         "--camera", "/World/Other", "--resolution", "64x32", "--in-place")
     assert code == 0, err
     assert out.strip() == str(path)
     scene = load_stage(path)                     # no --camera needed any more
@@ -55,7 +56,7 @@ def test_configure_in_place_creates_render_settings(usda, cli):
     assert scene.ao_radius == 0.75 and scene.settings.prim == "/Render/Settings"
     assert scene.up_axis == "Z" and scene.meters_per_unit == 0.01
     # Running it again edits the same prim.
-    assert cli("configure", path, "--effects", "")[0] == 0
+    assert cli("configure", path, "--effects", "", "--in-place")[0] == 0
     again = load_stage(path)
     assert again.effects.requested == frozenset() and again.ao_radius == 0.75
 
@@ -108,7 +109,7 @@ def test_configure_into_overrides_an_existing_render_settings_prim(usda, cli, tm
 def test_configure_refuses_bad_values_in_one_line(usda, cli, args, message):
     path = usda(SCENE)
     original = path.read_text()
-    code, _, err = cli("configure", path, *args)
+    code, _, err = cli("configure", path, *args, "--in-place")
     assert code == 2 and len(err.strip().splitlines()) == 1 and message in err
     assert path.read_text() == original
 
@@ -172,3 +173,91 @@ def test_preview_of_a_stage_without_camera(usda, cli, tmp_path):
     assert _read_png(out).std() > 5
     code, _, err = cli("preview", path, "--out", tmp_path / "p.jpg")
     assert code == 2 and "expected a .png" in err
+
+
+def test_configure_writes_the_stage_only_when_asked_in_place(usda, cli, tmp_path):
+    path = usda(SCENE)
+    original = path.read_text()
+    for args in (["--effects", "ao"], ["--frame"], ["--effects", "ao", "--in-place", "--into",
+                                                    tmp_path / "layer.usda"]):
+        code, out, err = cli("configure", path, *args)
+        lines = err.strip().splitlines()
+        assert code == 2 and len(lines) == 1 and str(path) in lines[0], (args, err)
+        assert "--into" in lines[0] and "--in-place" in lines[0] and out == ""
+        assert path.read_text() == original and not (tmp_path / "layer.usda").exists()
+    code, out, err = cli("configure", path, "--effects", "ao", "--in-place")
+    assert code == 0 and out.strip() == str(path) and "gipipe:effects" in path.read_text()
+
+
+# A small box far from the origin and, beside it, a floor and a wall: compact geometry whose
+# bounding sphere is much larger than its silhouette from a 3/4 view (the sphere fit left the
+# Utah teapot 11 of 27 rows tall).
+BOX = """
+def Mesh "Box"
+{
+    int[] faceVertexCounts = [4, 4, 4, 4, 4, 4]
+    int[] faceVertexIndices = [0, 1, 3, 2, 4, 6, 7, 5, 0, 4, 5, 1, 2, 3, 7, 6, 0, 2, 6, 4,
+                               1, 5, 7, 3]
+    point3f[] points = [(10, 0, 3), (10, 0, 3.4), (10, 0.6, 3), (10, 0.6, 3.4), (11.5, 0, 3),
+                        (11.5, 0, 3.4), (11.5, 0.6, 3), (11.5, 0.6, 3.4)]
+    uniform token subdivisionScheme = "none"
+}
+"""
+FRAMED = {"box": BOX, "floor and wall": SCENE.split('def Camera "Other"')[0]}
+
+
+def _coverage(layer, resolution):
+    """(h, w) bool: the pixels that see geometry, from the GL geometry pass (real render)."""
+    from gipipe.score import geometry_regions
+
+    found = geometry_regions(load_stage(layer, resolution=resolution))
+    if found is None:
+        pytest.skip("no backend renders geometry AOVs here")
+    return np.isfinite(found[0])
+
+
+def _span(mask, axis):
+    hit = np.flatnonzero(mask.any(axis=axis))
+    return hit.max() - hit.min() + 1, hit.min(), hit.max()
+
+
+@pytest.mark.parametrize("name", sorted(FRAMED))
+@pytest.mark.parametrize("resolution", [(48, 27), (24, 40)])
+def test_frame_fills_at_least_half_the_shorter_side_and_prints_its_camera(
+        usda, cli, tmp_path, name, resolution):
+    path = usda(FRAMED[name], camera=False)
+    layer = tmp_path / "framed.usda"
+    w, h = resolution
+    code, out, err = cli("configure", path, "--frame", "--into", layer, "--resolution",
+                         f"{w}x{h}")
+    assert code == 0, err
+    written, described = out.strip().splitlines()
+    assert written == str(layer) and described.startswith("camera /GipipeFrame/Camera: eye (")
+    cam = load_stage(layer).camera
+    eye = described.split("eye (")[1].split(")")[0]
+    assert np.allclose([float(v) for v in eye.split(",")], cam.camera_to_world[:3, 3],
+                       rtol=1e-3, atol=1e-6 * load_stage(layer).diagonal)
+    covered = _coverage(layer, (w, h))
+    rows, top, bottom = _span(covered, 1)
+    cols, left, right = _span(covered, 0)
+    # At least half the shorter side, in both directions where the shape allows it (both
+    # shapes here are compact); the side that binds the fit filled to FRAME_FILL (0.9) less a
+    # pixel at each end (pixel-centre sampling); nothing cut off at the border. The bounding
+    # sphere's fit filled the binding side to 0.59 at most on these stages.
+    assert min(rows, cols) >= min(w, h) / 2, (rows, cols)
+    assert max(rows / h, cols / w) >= FRAME_FILL - 2 / min(w, h), (rows, cols)
+    assert top > 0 and left > 0 and bottom < h - 1 and right < w - 1
+
+
+def test_frame_fits_the_real_teapot(cli, tmp_path):
+    from conftest import external_root
+
+    root = external_root()
+    teapot = root / "real" / "Teapot" / "Teapot.usd" if root else None
+    if teapot is None or not teapot.is_file():
+        pytest.skip("no external real/Teapot: set GIPIPE_EXTERNAL_SCENES")
+    layer = tmp_path / "teapot.usda"
+    code, out, err = cli("configure", teapot, "--frame", "--into", layer, "--resolution", "48x27")
+    assert code == 0, err
+    covered = _coverage(layer, (48, 27))
+    assert _span(covered, 1)[0] >= 27 / 2 and covered.sum() > 0.25 * covered.size
