@@ -11,7 +11,9 @@ The search, over `search_space` (the fields the backend tunes, each with the val
 
 1. **Grid.** Every built-in preset, and the product of the grid fields' values (the fields that
    set the cost: slices x steps x denoise passes for GTAO, samples x blur x resolution for
-   SSAO) over the backend's defaults.
+   SSAO) over the backend's defaults. With ``--fields`` only those fields move: the grid of
+   the grid fields among them, and only the built-in presets that differ from the defaults in
+   those fields alone (`_Search.seed_presets`).
 2. **Local search.** Coordinate (compass) search from the best: every tuned field moved to its
    neighbouring value on each side, all polled at once; move to the best decided improvement;
    when a poll finds none, poll half-way to those neighbours until a poll finds none.
@@ -580,9 +582,19 @@ class _Search:
                 + f" flickers that little; the least ({steadiest.label}: "
                 f"{_settings_text(steadiest.values)}) gave {steadiest.flicker:.3g}")
 
+    def seed_presets(self) -> list[dict]:
+        """The built-in presets the grid starts with: all of them, or with ``--fields`` those
+        that differ from the defaults in those fields only (always ``default``): a search
+        asked to tune some fields never changes the others."""
+        presets = [dict(values) for values in self.backend.presets.values()]
+        if self.options.fields is None:
+            return presets
+        return [{}] + [values for values in presets
+                       if set(canonical(self.backend, values)) <= set(self.knobs)]
+
     def run(self) -> Trial:
         backend = self.backend
-        seeds = [self.trial(dict(values), "preset") for values in backend.presets.values()]
+        seeds = [self.trial(values, "preset") for values in self.seed_presets()]
         grid_knobs = [k for k in self.knobs.values() if k.grid]
         grid = [self.trial(dict(zip((k.name for k in grid_knobs), point)), "grid")
                 for point in itertools.product(*(k.values for k in grid_knobs))]

@@ -409,3 +409,21 @@ def test_max_flicker_rules_settings_out_and_never_chooses_one_over_it(tuned_shot
         assert t is again.tuned or (t.flicker > limit and t.verdict == "over flicker"), t
     with pytest.raises(TuneError, match="no setting flickers that little"):
         run_tune([WALK], dataclasses.replace(options, max_flicker=steadiest.flicker / 2))
+
+
+def test_fields_tunes_only_those_fields_in_every_backend(tmp_path):
+    """``--fields`` with the first two tuned fields of each tunable backend: every setting tried,
+    and the tuned preset, differ from the defaults in those fields only (the search used to
+    seed its grid with every built-in preset, and chose one that changed nine other fields)."""
+    from gipipe.presets import load_preset_file
+    from gipipe.tune import TuneOptions, run_tune, search_space
+
+    for name in TUNABLE:
+        fields = tuple(search_space(name))[:2]
+        result = run_tune([CORNELL], TuneOptions(out=tmp_path / name, backend=name,
+                                                 fields=fields, max_evals=4,
+                                                 resolution=(16, 16), spp=4))
+        assert len(result.trials) > 1, name
+        for trial in result.trials:
+            assert set(trial.values) <= set(fields), (name, trial.label, trial.values)
+        assert set(load_preset_file(result.preset_file, name).values) <= set(fields), name
