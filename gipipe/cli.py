@@ -61,12 +61,12 @@ def info(stage: Path = StageArg, json_out: bool = typer.Option(False, "--json", 
 
     A stage without any camera can still be inspected (camera: null); rendering needs one.
     """
-    from gipipe.info import stage_info
+    from gipipe.info import resolution_text, stage_info
     from gipipe.scene import load_stage
 
     scene = load_stage(stage, time=time, camera=camera, resolution=parse_resolution(resolution),
                        require_camera=False)
-    data = stage_info(scene)
+    data = stage_info(scene, resolution_flag=resolution is not None)
     if json_out:
         typer.echo(json.dumps(data, indent=2))
         return
@@ -79,7 +79,7 @@ def info(stage: Path = StageArg, json_out: bool = typer.Option(False, "--json", 
     table.add_column("value")
     for key in ("meshes", "triangles", "instances", "materials", "resolution", "meters_per_unit",
                 "up_axis", "ao_radius"):
-        table.add_row(key, str(data[key]))
+        table.add_row(key, resolution_text(data) if key == "resolution" else str(data[key]))
     cam = data["camera"]
     if cam is None:
         table.add_row("camera", "none (inspect only; rendering needs a camera)")
@@ -187,7 +187,8 @@ def render(stage: Path = StageArg,
 
 @app.command()
 def backends():
-    """List the backends, their presets and the effects they produce."""
+    """List the registered backends, their presets and the effects they produce (whether each
+    can run on this machine: gipipe doctor)."""
     from gipipe.backends.registry import available_backends, get_backend
 
     for name in sorted(available_backends()):
@@ -197,6 +198,25 @@ def backends():
                        f"{', '.join(sorted(b.effects))}")
         except GipipeError as exc:
             typer.echo(f"{name}: unavailable ({exc})")
+    typer.echo("(registered backends; whether each can run here: gipipe doctor)")
+
+
+@app.command()
+def doctor(backends_: Optional[str] = typer.Option(
+               None, "--backends", help="Comma-separated backends to check (default: every "
+                                        "registered one)."),
+           json_out: bool = typer.Option(False, "--json", help="JSON output.")):
+    """Whether each backend can run here, and why not: EGL / OpenGL, libLLVM, Mitsuba,
+    xatlas, Chromium (the report's browser tests). Exit 1 when a checked backend cannot run."""
+    from gipipe.doctor import check
+
+    report = check(_backend_list(backends_))
+    if json_out:
+        typer.echo(json.dumps(report.to_dict(), indent=2))
+    else:
+        for line in report.lines():
+            typer.echo(line)
+    raise typer.Exit(report.exit_code)
 
 
 # --------------------------------------------------------------------------------------------

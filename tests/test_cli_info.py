@@ -68,3 +68,47 @@ def test_human_view_of_an_inferred_plan_and_flags(cli, usda):
 def test_resolution_help_says_the_flag_wins(cli):
     code, out, _ = cli("info", "--help")
     assert code == 0 and "wins over RenderSettings" in " ".join(out.split())
+
+
+def test_info_is_the_same_on_every_run(tmp_path):
+    """The reasons of an authored plan came in the order of a frozenset, which changes with
+    Python's string hash seed: four seeds, one output."""
+    import os
+    import subprocess
+    import sys
+
+    outputs = set()
+    for seed in ("1", "2", "3", "4"):
+        done = subprocess.run([sys.executable, "-m", "gipipe", "info", "--json",
+                               str(ROOT / "stages" / "cornell_box.usda")], capture_output=True,
+                              text=True, env=dict(os.environ, PYTHONHASHSEED=seed), timeout=300)
+        assert done.returncode == 0, done.stderr
+        outputs.add(done.stdout)
+    assert len(outputs) == 1
+    reasons = json.loads(outputs.pop())["effects"]["reasons"]
+    assert list(reasons) == ["ao", "direct", "indirect", "emission"]
+
+
+def test_info_says_where_the_resolution_comes_from(cli, usda):
+    authored = ROOT / "stages" / "cornell_box.usda"
+    assert "256x256 (RenderSettings)" in cli("info", authored)[1]
+    assert "32x16 (--resolution)" in cli("info", authored, "--resolution", "32x16")[1]
+    plain = usda(TRIANGLE)
+    code, out, _ = cli("info", plain)
+    assert code == 0 and "512x512 (gipipe's default: the stage authors none)" in out
+    assert json.loads(cli("info", "--json", plain)[1])["resolution_source"] == "default"
+    no_camera = usda(TRIANGLE, name="nocam.usda", camera=False)
+    code, out, _ = cli("info", no_camera)
+    assert code == 0 and "none (no camera to render with)" in out and "None" not in out
+    data = json.loads(cli("info", "--json", no_camera)[1])
+    assert data["resolution"] is None and data["resolution_source"] is None
+
+
+TRIANGLE = """
+def Mesh "M"
+{
+    int[] faceVertexCounts = [3]
+    int[] faceVertexIndices = [0, 1, 2]
+    point3f[] points = [(0, 0, 0), (1, 0, 0), (0, 1, 0)]
+}
+"""

@@ -13,7 +13,8 @@ from pathlib import Path
 from pxr import UsdGeom, UsdRender
 
 from gipipe.camera import CONFORM_POLICIES
-from gipipe.effects import DEFAULT_AO_RADIUS_FRACTION, EffectPlan, infer_effects, parse_effects
+from gipipe.effects import (DEFAULT_AO_RADIUS_FRACTION, EFFECTS, EffectPlan, infer_effects,
+                            parse_effects)
 from gipipe.errors import StageError
 from gipipe.scene.model import StageSettings
 
@@ -90,8 +91,9 @@ def _effect_plan(settings: StageSettings, lights: list, file: Path) -> EffectPla
     attributes = settings.attributes
     if "gipipe:effects" in attributes:
         requested = parse_effects(attributes["gipipe:effects"], str(file), settings.prim)
+        # In the contract's order: a frozenset's own order changes with the hash seed.
         return EffectPlan(requested, "authored",
-                          {e: "authored in gipipe:effects" for e in requested})
+                          {e: "authored in gipipe:effects" for e in EFFECTS if e in requested})
     finite = [l for l in lights if l.type != "dome"]
     return infer_effects(has_lights=bool(lights), has_non_dome_light=bool(
         [l for l in finite if l.type != "mesh"]), has_emission=any(
