@@ -11,6 +11,17 @@ __version__ = "0.1.0"
 _configure_drjit_llvm()
 
 
+def _register_usd_schema() -> None:
+    """Make gipipe's codeless API schema known to usd-core (`gipipe.schema`) before this process
+    opens a stage: usd-core reads its schemas once, at the first stage it opens."""
+    from gipipe.schema import register
+
+    register()
+
+
+_register_usd_schema()
+
+
 def read_metrics(path):
     """The metrics of a ``gipipe score``/``sweep`` output folder (or a metrics CSV) as a typed
     pandas DataFrame (needs the ``pandas`` extra); see `gipipe.io.dataframe`."""

@@ -137,6 +137,15 @@ def configure(stage: Path = StageArg,
         typer.echo(written.camera.describe())
 
 
+@app.command("schema-path")
+def schema_path():
+    """The folder of gipipe's codeless USD API schema (GipipeRenderSettingsAPI): add it to
+    PXR_PLUGINPATH_NAME so usdview, Houdini and other USD tools know gipipe's attributes."""
+    from gipipe.schema import SCHEMA_DIR
+
+    typer.echo(str(SCHEMA_DIR))
+
+
 @app.command()
 def preview(stage: Path = StageArg,
             out: Path = typer.Option(..., "--out", help="PNG file to write."),

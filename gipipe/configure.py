@@ -34,6 +34,7 @@ from pathlib import Path
 
 from gipipe.effects import EFFECTS, parse_effects
 from gipipe.errors import GipipeError, StageError
+from gipipe.schema import apply as apply_schema
 
 DEFAULT_SETTINGS_PATH = "/Render/Settings"
 # Root-layer metadata a sublayering layer must carry over for the composed stage to mean the same.
@@ -225,6 +226,7 @@ def _author(layer, file: Path, effects, ao_radius, camera, resolution,
                                    f"{', '.join(cams) or 'none'}")
     rs = _settings_prim(stage)
     prim = rs.GetPrim()
+    apply_schema(prim)      # typed, documented attributes for USD tools (`gipipe.schema`)
     if effects is not None:
         prim.CreateAttribute("gipipe:effects", Sdf.ValueTypeNames.TokenArray, custom=True,
                              variability=Sdf.VariabilityUniform).Set(effects)
