@@ -10,7 +10,7 @@ from gipipe.scene import load_stage
 
 STAGES = sorted((ROOT / "stages").glob("*.usda"))
 REQUIRED = {"stage", "meshes", "triangles", "instances", "lights", "camera", "resolution",
-            "meters_per_unit", "up_axis", "effects", "warnings"}
+            "resolution_source", "meters_per_unit", "up_axis", "effects", "warnings"}
 
 
 @pytest.mark.parametrize("stage", STAGES, ids=lambda p: p.stem)
