@@ -233,15 +233,16 @@ def test_a_budget_no_setting_meets_is_one_line(tmp_path, cli):
 
 @pytest.fixture(scope="module")
 def tuned(tmp_path_factory):
-    """Each tunable backend tuned cheaply on the Cornell box: the grid fields only."""
-    from gipipe.tune import TuneOptions, run_tune, search_space
+    """Each tunable backend tuned cheaply on the Cornell box: every tuned field (so the built-in
+    presets seed the search, which --fields would leave out where they change other fields),
+    at most 30 settings."""
+    from gipipe.tune import TuneOptions, run_tune
 
     results = {}
     for name in TUNABLE:
-        grid = tuple(k.name for k in search_space(name).values() if k.grid)
         out = tmp_path_factory.mktemp(f"tune-{name}")
         results[name] = run_tune([CORNELL], TuneOptions(
-            out=out, backend=name, fields=grid, max_evals=30, resolution=(32, 32), spp=64))
+            out=out, backend=name, max_evals=30, resolution=(32, 32), spp=64))
     return results
 
 
