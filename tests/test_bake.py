@@ -791,12 +791,14 @@ def Xform "World"
 
 def test_bake_agrees_with_the_reference_on_the_textured_teapot(tmp_path):
     """The Teapot's Fancy variant (its diffuse texture read), lit by a sun and a uniform sky
-    and framed by ``configure --frame``, at 96 x 54 px (the teapot covers ~340 pixels) against
+    and framed by ``configure --frame``, at 96 x 54 px (the teapot covers ~1370 pixels) against
     the reference (64 spp, Lambertian materials, what the bake shades), over the pixels that see
-    the teapot. Tolerances: AO mean within 2% (measured -0.8%), beauty's luminance mean within
+    the teapot. Tolerances: AO mean within 2% (measured -0.7%), beauty's luminance mean within
     4% (measured -1.0%), and the median of 6 x 6-pixel blocks at least half on the teapot within
-    10% (measured 2.8%, worst of its 10 blocks 9.9%: the edges and the sun shadow are sharper
-    than a texel of this small bake)."""
+    10% (measured 2.0%, worst of its 35 blocks 8.9%: the edges and the sun shadow are sharper
+    than a texel of this small bake). Measured with the frame fitted to the teapot's corners;
+    the bounding-sphere frame it replaced left ~340 pixels and 10 blocks, with -0.8%, -1.0%,
+    2.8% and 9.9%."""
     pytest.importorskip("gipipe.backends.mitsuba.reference")
     from gipipe.configure import configure_stage
     from gipipe.render import render_scene
