@@ -62,12 +62,12 @@ def info(stage: Path = StageArg, json_out: bool = typer.Option(False, "--json", 
 
     A stage without any camera can still be inspected (camera: null); rendering needs one.
     """
-    from gipipe.info import stage_info
+    from gipipe.info import resolution_text, stage_info
     from gipipe.scene import load_stage
 
     scene = load_stage(stage, time=time, camera=camera, resolution=parse_resolution(resolution),
                        require_camera=False)
-    data = stage_info(scene)
+    data = stage_info(scene, resolution_flag=resolution is not None)
     if json_out:
         typer.echo(json.dumps(data, indent=2))
         return
@@ -80,7 +80,7 @@ def info(stage: Path = StageArg, json_out: bool = typer.Option(False, "--json", 
     table.add_column("value")
     for key in ("meshes", "triangles", "instances", "materials", "resolution", "meters_per_unit",
                 "up_axis", "ao_radius"):
-        table.add_row(key, str(data[key]))
+        table.add_row(key, resolution_text(data) if key == "resolution" else str(data[key]))
     cam = data["camera"]
     if cam is None:
         table.add_row("camera", "none (inspect only; rendering needs a camera)")
@@ -116,18 +116,35 @@ def configure(stage: Path = StageArg,
                   None, "--resolution", help="WxH in pixels to record on RenderSettings."),
               into: Optional[Path] = typer.Option(
                   None, "--into", help="Write a new layer that sublayers STAGE (STAGE stays "
-                                       "untouched) instead of editing STAGE in place."),
+                                       "untouched). This or --in-place is required."),
+              in_place: bool = typer.Option(
+                  False, "--in-place", help="Rewrite STAGE itself (its root layer) instead."),
               frame: bool = typer.Option(
-                  False, "--frame", help="Add a camera framing the stage's bounds (3/4 view, "
-                                         "clipping range from the bounds) and render with it; "
-                                         "for assets without a camera.")):
-    """Write gipipe's settings onto the stage's RenderSettings prim (created when absent)."""
-    from gipipe.configure import configure_stage
+                  False, "--frame", help="Add a camera that fits the visible geometry to the "
+                                         "frame (3/4 view, clipping range from its depths), "
+                                         "render with it and print it; for assets without "
+                                         "a camera.")):
+    """Write gipipe's settings onto the stage's RenderSettings prim (created when absent):
+    into a new layer (--into) or, only when asked, the stage itself (--in-place). Prints the
+    layer written, and with --frame the camera it made."""
+    from gipipe.configure import configure as configure_layer
 
     tokens = None if effects is None else [t.strip() for t in effects.split(",") if t.strip()]
-    written = configure_stage(stage, effects=tokens, ao_radius=ao_radius, camera=camera,
-                              resolution=parse_resolution(resolution), into=into, frame=frame)
-    typer.echo(str(written))
+    written = configure_layer(stage, effects=tokens, ao_radius=ao_radius, camera=camera,
+                              resolution=parse_resolution(resolution), into=into,
+                              in_place=in_place, frame=frame)
+    typer.echo(str(written.path))
+    if written.camera is not None:
+        typer.echo(written.camera.describe())
+
+
+@app.command("schema-path")
+def schema_path():
+    """The folder of gipipe's codeless USD API schema (GipipeRenderSettingsAPI): add it to
+    PXR_PLUGINPATH_NAME so usdview, Houdini and other USD tools know gipipe's attributes."""
+    from gipipe.schema import SCHEMA_DIR
+
+    typer.echo(str(SCHEMA_DIR))
 
 
 @app.command()
@@ -180,7 +197,8 @@ def render(stage: Path = StageArg,
 
 @app.command()
 def backends():
-    """List the backends, their presets and the effects they produce."""
+    """List the registered backends, their presets and the effects they produce (whether each
+    can run on this machine: gipipe doctor)."""
     from gipipe.backends.registry import available_backends, get_backend
 
     for name in sorted(available_backends()):
@@ -190,6 +208,25 @@ def backends():
                        f"{', '.join(sorted(b.effects))}")
         except GipipeError as exc:
             typer.echo(f"{name}: unavailable ({exc})")
+    typer.echo("(registered backends; whether each can run here: gipipe doctor)")
+
+
+@app.command()
+def doctor(backends_: Optional[str] = typer.Option(
+               None, "--backends", help="Comma-separated backends to check (default: every "
+                                        "registered one)."),
+           json_out: bool = typer.Option(False, "--json", help="JSON output.")):
+    """Whether each backend can run here, and why not: EGL / OpenGL, libLLVM, Mitsuba,
+    xatlas, Chromium (the report's browser tests). Exit 1 when a checked backend cannot run."""
+    from gipipe.doctor import check
+
+    report = check(_backend_list(backends_))
+    if json_out:
+        typer.echo(json.dumps(report.to_dict(), indent=2))
+    else:
+        for line in report.lines():
+            typer.echo(line)
+    raise typer.Exit(report.exit_code)
 
 
 # --------------------------------------------------------------------------------------------

@@ -233,15 +233,16 @@ def test_a_budget_no_setting_meets_is_one_line(tmp_path, cli):
 
 @pytest.fixture(scope="module")
 def tuned(tmp_path_factory):
-    """Each tunable backend tuned cheaply on the Cornell box: the grid fields only."""
-    from gipipe.tune import TuneOptions, run_tune, search_space
+    """Each tunable backend tuned cheaply on the Cornell box: every tuned field (so the built-in
+    presets seed the search, which --fields would leave out where they change other fields),
+    at most 30 settings."""
+    from gipipe.tune import TuneOptions, run_tune
 
     results = {}
     for name in TUNABLE:
-        grid = tuple(k.name for k in search_space(name).values() if k.grid)
         out = tmp_path_factory.mktemp(f"tune-{name}")
         results[name] = run_tune([CORNELL], TuneOptions(
-            out=out, backend=name, fields=grid, max_evals=30, resolution=(32, 32), spp=64))
+            out=out, backend=name, max_evals=30, resolution=(32, 32), spp=64))
     return results
 
 
@@ -409,3 +410,21 @@ def test_max_flicker_rules_settings_out_and_never_chooses_one_over_it(tuned_shot
         assert t is again.tuned or (t.flicker > limit and t.verdict == "over flicker"), t
     with pytest.raises(TuneError, match="no setting flickers that little"):
         run_tune([WALK], dataclasses.replace(options, max_flicker=steadiest.flicker / 2))
+
+
+def test_fields_tunes_only_those_fields_in_every_backend(tmp_path):
+    """``--fields`` with the first two tuned fields of each tunable backend: every setting tried,
+    and the tuned preset, differ from the defaults in those fields only (the search used to
+    seed its grid with every built-in preset, and chose one that changed nine other fields)."""
+    from gipipe.presets import load_preset_file
+    from gipipe.tune import TuneOptions, run_tune, search_space
+
+    for name in TUNABLE:
+        fields = tuple(search_space(name))[:2]
+        result = run_tune([CORNELL], TuneOptions(out=tmp_path / name, backend=name,
+                                                 fields=fields, max_evals=4,
+                                                 resolution=(16, 16), spp=4))
+        assert len(result.trials) > 1, name
+        for trial in result.trials:
+            assert set(trial.values) <= set(fields), (name, trial.label, trial.values)
+        assert set(load_preset_file(result.preset_file, name).values) <= set(fields), name
