@@ -129,8 +129,6 @@ def _render_frame(stage, backend_name: str, out, preset: str, resolution, camera
     ``frame``, a shot's frame label, when given). The scene's warnings join ``warnings``; the
     first frame prints them (`warning_lines`)."""
     scene = load_stage(stage, time=time, camera=camera, resolution=resolution)
-    if not scene.effects.requested & get_backend(backend_name).effects:   # before rendering
-        raise StageError(scene.path, no_effects_message(scene, backend_name))
     if not warnings:
         for line in warning_lines(stage, scene.warnings):
             log.warning("%s", line)
@@ -138,6 +136,10 @@ def _render_frame(stage, backend_name: str, out, preset: str, resolution, camera
     if "output_dir" in get_backend(backend_name).Settings.names():
         overrides.setdefault("output_dir", str(out))  # e.g. bake: lightmaps beside the AOVs
     settings = get_backend(backend_name).settings_for(preset, scene, **overrides)
+    # A stage's broken attributes (just read) are named first; then whether the backend can
+    # produce any effect the stage asks for, still before rendering.
+    if not scene.effects.requested & get_backend(backend_name).effects:   # before rendering
+        raise StageError(scene.path, no_effects_message(scene, backend_name))
     try:
         result = render_scene(scene, backend_name, preset, settings=settings)
     except MemoryError as exc:  # a stage too large for this machine: one line naming it
