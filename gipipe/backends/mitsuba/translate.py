@@ -355,12 +355,17 @@ def _bsdf_dict(mat, double_sided: bool, materials: str, warnings: list[str]) -> 
     if mat.opacity < 1.0 and not mat.cutout:
         warnings.append(f"{mat.path}: opacity {mat.opacity:g} ignored (rendered opaque; only "
                         "cutouts, opacityThreshold > 0, are read)")
-    if mat.normal_texture is not None:
-        # Mitsuba's normalmap decodes 2 x - 1 from the texture: store (value + 1) / 2 of the
-        # USD value (image * scale + bias). Its frame: (dp/du made orthogonal to n, n x that, n).
-        encoded = _texture_dict(mat.normal_texture, signed=True)
-        bsdf = {"type": "normalmap", "normalmap": encoded, "bsdf": bsdf}
     bsdf = {"type": "twosided", "bsdf": bsdf} if double_sided else bsdf
+    if mat.normal_texture is not None:
+        # gipipe_normalmap (normalmap.py: the view never picks the normal) decodes 2 x - 1 from
+        # the texture: store (value + 1) / 2 of the USD value (image * scale + bias). Its frame:
+        # (dp/du made orthogonal to n, n x that, n). Around twosided, so a back face shades
+        # with the mapped normal reversed.
+        from gipipe.backends.mitsuba.normalmap import PLUGIN, register
+
+        register()
+        encoded = _texture_dict(mat.normal_texture, signed=True)
+        bsdf = {"type": PLUGIN, "normalmap": encoded, "bsdf": bsdf}
     if mat.cutout:   # opacity 0 or 1 (thresholded), so the mask is present or absent
         mask = mat.cutout_mask()
         opacity = 0.0 if mask is None else {
