@@ -44,10 +44,12 @@ SUN_TILT = 30.0            # degrees between the sun and the quad's normal
 # is 0 up to float rounding and 4 samples give the converged value (checked below).
 SPP = 4
 # Allowed |ratio - 1|. The reference: its per-pixel estimator has no spread here (variance layer
-# 0, asserted), so what is left is float32 texture filtering, measured at 0.0007 (flat view,
-# smooth map) and 0.0012 (ridged map); 0.005 keeps 4x that. The GL backends sample a mipmapped
-# normal map (Toksvig's length in the albedo), which averages the texels under a pixel:
-# measured within 0.6 % at 75 degrees, so 0.02.
+# 0 up to rounding, asserted), so what is left is float32 texture filtering: measured 1.00000 on
+# all five views; 0.005 is far above that and far below the 7-68 % the view used to move it.
+# The other backends sample a mipmapped normal map (Toksvig's length in the albedo), which
+# averages the texels under a pixel: measured 0.9985 / 0.9985 / 1.0001 (smooth map, 0 / 60 / 75
+# degrees) and 0.9878 / 0.9907 (ridged, +60 / -60) in raster, ssao, ssdo and the bake alike,
+# so 0.02.
 TOLERANCE = {"reference": 0.005}
 GL_TOLERANCE = 0.02
 # Backends' sample settings (Monte Carlo ones only take them).

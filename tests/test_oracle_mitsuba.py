@@ -11,8 +11,20 @@ two-sided z-test, Sidak-corrected to alpha 0.01 over the image, at least 99.75% 
 consistent (`gipipe.metrics.mitsuba_gate`, each image with its own variance), and the image
 mean within 3 standard errors.
 
+Normal-mapped materials: generated stages (a floor with a random tangent-space normal map,
+turned about its normal, under a sun and a sphere light) read the same way, the map by
+Mitsuba's own ``normalmap`` from the PNG, with its flip of normals turned away from the viewer
+and its terminator term off. That is Lambert with the mapped normal only where every mapped
+normal faces the camera, so those stages are seen from near their normal and gipipe's
+``direct`` must pass the same image test: it checks the translation (decoding, v flip, tangent
+frame, wrap). Seen at grazing, where mapped normals turn away, Mitsuba's normalmap depends on
+the view (mirrored with its flip, black without) and gipipe's is judged against a numpy
+integration of Lambert with the mapped normal (a ray caster over the stage's triangles read
+with usd-core, the PNG with OpenImageIO), the oracle that caught the view-dependent reference.
+
 ``make test`` runs the first examples (small images); ``GIPIPE_ORACLE_EXAMPLES=N`` runs N of
-`EXAMPLES` (more stages, larger images, other seeds): ``make oracles``.
+`EXAMPLES` (more stages, larger images, other seeds) and of each normal-map list: ``make
+oracles``.
 """
 from __future__ import annotations
 
@@ -81,6 +93,29 @@ def _surface_inputs(prim) -> tuple[tuple, tuple]:
     return diffuse, emission
 
 
+def _normal_map(prim) -> str | None:
+    """The file of the UsdUVTexture feeding the bound UsdPreviewSurface's ``normal`` (None
+    without one). The oracle reads the usual encoding only: scale (2, 2, 2), bias (-1, -1, -1),
+    raw, repeat-wrapped, through a vertex primvar ``st``."""
+    material, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()
+    if not material:
+        return None
+    shader = material.ComputeSurfaceSource()[0]
+    normal = shader.GetInput("normal")
+    if not normal or not normal.HasConnectedSource():
+        return None
+    texture = UsdShade.Shader(normal.GetConnectedSource()[0].GetPrim())
+    assert texture.GetIdAttr().Get() == "UsdUVTexture"
+    for name, expected in (("scale", (2, 2, 2)), ("bias", (-1, -1, -1))):
+        assert tuple(texture.GetInput(name).Get())[:3] == expected, \
+            f"the oracle does not read a normal map {name} other than {expected}"
+    assert texture.GetInput("sourceColorSpace").Get() == "raw"
+    for wrap in ("wrapS", "wrapT"):
+        authored = texture.GetInput(wrap)
+        assert not authored or authored.Get() == "repeat", "the oracle wraps with repeat only"
+    return texture.GetInput("file").Get().resolvedPath
+
+
 def _mesh_dict(prim, time, to_worlds=None) -> dict:
     """One mi.Mesh of ``prim`` placed by each (4, 4) column-vector matrix of ``to_worlds``
     (default: its own local-to-world transform)."""
@@ -118,6 +153,22 @@ def _mesh_dict(prim, time, to_worlds=None) -> dict:
             f"the oracle does not read {mesh.GetNormalsInterpolation()} normals"
     diffuse, emission = _surface_inputs(prim)
     bsdf = {"type": "diffuse", "reflectance": _rgb(diffuse)}
+    normal_file = _normal_map(prim)
+    texcoords = None
+    if normal_file is not None:
+        # Mitsuba's own normalmap reading the file itself (raw, bilinear), without its flip of
+        # normals turned away from the viewer and its terminator term: Lambert with the mapped
+        # normal wherever every mapped normal faces the camera (the normal-mapped examples are
+        # built so; where one turns away tests/test_normal_maps.py's integration is the truth).
+        bsdf = {"type": "normalmap", "flip_invalid_normals": False,
+                "use_shadowing_function": False, "bsdf": bsdf,
+                "normalmap": {"type": "bitmap", "filename": normal_file, "raw": True,
+                              "filter_type": "bilinear", "wrap_mode": "repeat"}}
+        st = UsdGeom.PrimvarsAPI(mesh).GetPrimvar("st")
+        assert st.GetInterpolation() == UsdGeom.Tokens.vertex, "the oracle reads vertex st only"
+        st = np.array(st.Get(time), np.float64)
+        # Mitsuba's uv (0, 0) is the image's first (top) row; USD's st (0, 0) its bottom.
+        texcoords = np.concatenate([np.stack([st[:, 0], 1.0 - st[:, 1]], 1)] * len(to_worlds))
     if mesh.GetDoubleSidedAttr().Get(time):
         bsdf = {"type": "twosided", "bsdf": bsdf}
     props = mi.Properties()
@@ -125,12 +176,15 @@ def _mesh_dict(prim, time, to_worlds=None) -> dict:
     if any(e > 0 for e in emission):
         props["emitter"] = mi.load_dict({"type": "area", "radiance": _rgb(emission)})
     out = mi.Mesh(str(prim.GetPath()), len(points), len(triangles), props,
-                  has_vertex_normals=normals is not None)
+                  has_vertex_normals=normals is not None,
+                  has_vertex_texcoords=texcoords is not None)
     params = mi.traverse(out)
     params["vertex_positions"] = mi.Float(points.astype(np.float32).ravel())
     params["faces"] = mi.UInt32(triangles.ravel())
     if normals is not None:
         params["vertex_normals"] = mi.Float(normals.astype(np.float32).ravel())
+    if texcoords is not None:
+        params["vertex_texcoords"] = mi.Float(texcoords.astype(np.float32).ravel())
     params.update()
     return out
 
@@ -297,19 +351,297 @@ def test_reference_beauty_matches_mitsuba_reading_the_stage_itself(stage_name, w
     # (hallway: 2x brighter pixels at z 10 with a native variance that saw none there).
     own_sd = np.sqrt(np.maximum(result.aovs["beauty"].variance.astype(np.float64), 0.0))
     test_var = np.square(own_sd @ SRGB_TO_XYZ.T)
-    ref_var = per_sample / NATIVE_SPP
-    gate = mitsuba_gate(beauty, m1, test_var, ref_var)
+    judge(f"{stage_name} {w}x{h}", beauty, test_var, m1, per_sample / NATIVE_SPP, tmp_path)
+
+
+def judge(label: str, ours, ours_var, native, native_var, tmp_path) -> None:
+    """Mitsuba's image test (module doc) of gipipe's XYZ image ``ours`` against ``native``,
+    each (h, w, 3) with the variance of its mean; fails with an evidence EXR."""
+    gate = mitsuba_gate(ours, native, ours_var, native_var)
     with np.errstate(divide="ignore", invalid="ignore"):
-        z = np.where(test_var + ref_var > 0, np.abs(beauty - m1) / np.sqrt(test_var + ref_var),
-                     np.where(np.abs(beauty - m1) <= 1e-6, 0.0, np.inf))
-    print(f"{stage_name} {w}x{h}: worst |z| {z.max():.3f}; {gate.detail}")
-    n = w * h
-    stderr = np.sqrt((test_var + ref_var).sum(axis=(0, 1))) / n
-    mean_diff = np.abs(beauty.mean(axis=(0, 1)) - m1.mean(axis=(0, 1)))
+        z = np.where(ours_var + native_var > 0,
+                     np.abs(ours - native) / np.sqrt(ours_var + native_var),
+                     np.where(np.abs(ours - native) <= 1e-6, 0.0, np.inf))
+    print(f"{label}: worst |z| {z.max():.3f}; {gate.detail}")
+    n = ours.shape[0] * ours.shape[1]
+    stderr = np.sqrt((ours_var + native_var).sum(axis=(0, 1))) / n
+    mean_diff = np.abs(ours.mean(axis=(0, 1)) - native.mean(axis=(0, 1)))
     if not gate.passed or np.any(mean_diff > 3 * stderr):
         from gipipe.io.exr import write_layers
 
-        evidence = write_layers(tmp_path / f"{stage_name}_oracle.exr",
-                                {"gipipe": beauty, "mitsuba": m1, "z": np.minimum(z, 1e3)})
-        pytest.fail(f"{stage_name}: {gate.detail}; image mean off by {mean_diff} "
+        evidence = write_layers(tmp_path / f"{label.split()[0]}_oracle.exr",
+                                {"gipipe": ours, "mitsuba": native, "z": np.minimum(z, 1e3)})
+        pytest.fail(f"{label}: {gate.detail}; image mean off by {mean_diff} "
                     f"(3 SE = {3 * stderr}); XYZ images and z map: {evidence}")
+
+
+# --------------------------------------------------------------------------------------------
+# Normal-mapped materials, on stages generated here
+# --------------------------------------------------------------------------------------------
+
+# (seed, width): the first DEFAULT_NORMAL_MAP_EXAMPLES run in make test.
+NORMAL_MAP_EXAMPLES = [(21, 24), (22, 24), (23, 48), (24, 48), (25, 64), (26, 64)]
+DEFAULT_NORMAL_MAP_EXAMPLES = 2
+MAX_MAP_TILT = 40.0        # degrees: mapped normals tilt at most this far from the mesh normal
+MAX_VIEW_TILT = 10.0       # degrees: the camera's axis off the floor's normal; with the 19.8
+                           # degree half field of view no mapped normal turns from the camera
+
+
+def normal_mapped_stage(path: Path, seed: int, width: int, view_tilt=(0.0, MAX_VIEW_TILT),
+                        lamp: bool = True) -> Path:
+    """A floor of 2 x 2 quads (st repeating the map 1 or 2 times, turned a random angle about
+    its normal and shifted) with a random sinusoidal tangent-space normal map (an 8-bit PNG
+    written with OpenImageIO, scale 2, bias -1), a sun within 40 degrees of the normal (on the
+    camera's side) and (with
+    ``lamp``) a sphere light beside the view, seen from a random azimuth ``view_tilt`` (range,
+    degrees) off the floor's normal."""
+    import OpenImageIO as oiio
+    from pxr import Sdf
+
+    rng = np.random.default_rng(seed)
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    stage.SetDefaultPrim(UsdGeom.Xform.Define(stage, "/World").GetPrim())
+    texels = 32
+    centres = (np.arange(texels) + 0.5) / texels
+    s, t = np.meshgrid(centres, 1.0 - centres)
+    a, b = np.tan(np.radians(MAX_MAP_TILT)) * rng.uniform(0.6, 1.0, 2) / np.sqrt(2)
+    f, g = rng.integers(1, 3, 2)
+    phase = rng.uniform(0, 1, 2)
+    n = np.stack([a * np.sin(2 * np.pi * (f * s + phase[0])),
+                  b * np.sin(2 * np.pi * (g * t + phase[1])), np.ones_like(s)], -1)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    png = path.parent / f"normal_{seed}.png"
+    out = oiio.ImageOutput.create(str(png))
+    assert out.open(str(png), oiio.ImageSpec(texels, texels, 3, "uint8"))
+    assert out.write_image(np.round((n + 1) * 127.5).astype(np.uint8))
+    out.close()
+
+    material = UsdShade.Material.Define(stage, "/World/Looks/Mapped")
+    surface = UsdShade.Shader.Define(stage, "/World/Looks/Mapped/Surface")
+    surface.CreateIdAttr("UsdPreviewSurface")
+    surface.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(
+        Gf.Vec3f(*rng.uniform(0.3, 0.8, 3).tolist()))
+    surface.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(1.0)
+    material.CreateSurfaceOutput().ConnectToSource(surface.ConnectableAPI(), "surface")
+    reader = UsdShade.Shader.Define(stage, "/World/Looks/Mapped/St")
+    reader.CreateIdAttr("UsdPrimvarReader_float2")
+    reader.CreateInput("varname", Sdf.ValueTypeNames.String).Set("st")
+    texture = UsdShade.Shader.Define(stage, "/World/Looks/Mapped/Normal")
+    texture.CreateIdAttr("UsdUVTexture")
+    texture.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(f"./{png.name}")
+    texture.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(
+        reader.CreateOutput("result", Sdf.ValueTypeNames.Float2))
+    texture.CreateInput("scale", Sdf.ValueTypeNames.Float4).Set(Gf.Vec4f(2, 2, 2, 1))
+    texture.CreateInput("bias", Sdf.ValueTypeNames.Float4).Set(Gf.Vec4f(-1, -1, -1, 0))
+    texture.CreateInput("sourceColorSpace", Sdf.ValueTypeNames.Token).Set("raw")
+    for wrap in ("wrapS", "wrapT"):
+        texture.CreateInput(wrap, Sdf.ValueTypeNames.Token).Set("repeat")
+    surface.CreateInput("normal", Sdf.ValueTypeNames.Normal3f).ConnectToSource(
+        texture.CreateOutput("rgb", Sdf.ValueTypeNames.Float3))
+
+    floor = UsdGeom.Mesh.Define(stage, "/World/Floor")
+    xs = np.linspace(-4.0, 4.0, 3)
+    floor.CreatePointsAttr([Gf.Vec3f(float(x), float(y), 0.0) for y in xs for x in xs])
+    floor.CreateFaceVertexCountsAttr([4] * 4)
+    floor.CreateFaceVertexIndicesAttr([r * 3 + c + k for r in range(2) for c in range(2)
+                                       for k in (0, 1, 4, 3)])
+    floor.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+    repeat = float(rng.integers(1, 3))
+    UsdGeom.PrimvarsAPI(floor).CreatePrimvar(
+        "st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.vertex).Set(
+        [Gf.Vec2f(float(u), float(v)) for v in np.linspace(0, repeat, 3)
+         for u in np.linspace(0, repeat, 3)])
+    floor.AddTranslateOp().Set(Gf.Vec3d(*rng.uniform(-0.5, 0.5, 2).tolist(), 0.0))
+    floor.AddRotateZOp().Set(float(rng.uniform(0, 360)))
+    UsdShade.MaterialBindingAPI.Apply(floor.GetPrim()).Bind(material)
+
+    sun = UsdLux.DistantLight.Define(stage, "/World/Sun")
+    sun.CreateAngleAttr(0.0)
+    sun.CreateIntensityAttr(float(rng.uniform(1.0, 3.0)))
+    # The sun on the camera's side (azimuth within 60 degrees): mapped normals that turn from
+    # the camera then turn from the sun too, and mirroring them (Mitsuba's flip) brightens.
+    view_azimuth = float(rng.uniform(0, 360))
+    sun.AddRotateZOp().Set(view_azimuth + float(rng.uniform(-60, 60)))
+    sun.AddRotateXOp().Set(float(rng.uniform(0, 40)))
+    lamp_intensity, lamp_y = rng.uniform(5.0, 20.0), rng.uniform(-1, 1)
+    if lamp:
+        sphere = UsdLux.SphereLight.Define(stage, "/World/Lamp")
+        sphere.CreateRadiusAttr(0.3)
+        sphere.CreateIntensityAttr(float(lamp_intensity))
+        sphere.AddTranslateOp().Set(Gf.Vec3d(3.5, float(lamp_y), 2.0))
+
+    camera = UsdGeom.Camera.Define(stage, "/World/Camera")
+    camera.CreateFocalLengthAttr(50.0)
+    camera.CreateHorizontalApertureAttr(36.0)
+    camera.CreateVerticalApertureAttr(36.0)
+    camera.CreateClippingRangeAttr(Gf.Vec2f(0.1, 100.0))
+    camera.AddRotateZOp().Set(view_azimuth)
+    camera.AddRotateXOp().Set(float(rng.uniform(*view_tilt)))
+    camera.AddTranslateOp().Set(Gf.Vec3d(0, 0, 8))
+    settings = UsdRender.Settings.Define(stage, "/World/Render/Settings")
+    settings.CreateCameraRel().SetTargets([camera.GetPath()])
+    settings.CreateResolutionAttr(Gf.Vec2i(width, width))
+    stage.SetMetadata("renderSettingsPrimPath", "/World/Render/Settings")
+    stage.Save()
+    return path
+
+
+NORMAL_MAP_COUNT = int(os.environ.get("GIPIPE_ORACLE_EXAMPLES", DEFAULT_NORMAL_MAP_EXAMPLES))
+
+
+@pytest.mark.parametrize("seed, width", NORMAL_MAP_EXAMPLES[:NORMAL_MAP_COUNT],
+                         ids=[f"normalmap-{w}px-seed{k}" for k, w in
+                              NORMAL_MAP_EXAMPLES[:NORMAL_MAP_COUNT]])
+def test_reference_normal_map_matches_mitsuba_reading_the_stage_itself(seed, width, tmp_path,
+                                                                      monkeypatch):
+    """Direct light on a generated normal-mapped floor: gipipe's translation (the map's
+    decoding, scale and bias, its v flip, the tangent frame, the texture's wrap) against
+    Mitsuba's own normalmap reading the PNG, by the image test of the module doc."""
+    from gipipe.backends.mitsuba.translate import set_variant
+    from gipipe.effects import EffectPlan
+
+    monkeypatch.setenv("GIPIPE_CACHE", str(tmp_path / "cache"))
+    set_variant("llvm_ad_rgb")
+    path = normal_mapped_stage(tmp_path / f"normal_mapped_{seed}.usda", seed, width)
+    native, w, h = native_scene(path, width, max_depth=2)    # emission + direct
+    scene = load_stage(path, resolution=(w, h))
+    scene.effects = EffectPlan(frozenset({"direct"}), "authored")
+    result = render_scene(scene, "reference", spp=GIPIPE_SPP, seed=seed, cache_dir="off")
+    assert result.metadata["non_finite"]["direct"] == 0
+    direct = result.aovs["direct"].data.astype(np.float64) @ SRGB_TO_XYZ.T
+    own_sd = np.sqrt(np.maximum(result.aovs["direct"].variance.astype(np.float64), 0.0))
+    img = np.array(mi.render(mi.load_dict(native), spp=NATIVE_SPP, seed=1000 + seed), np.float64)
+    m1, m2 = img[..., 3:6], img[..., 6:9]
+    per_sample = np.maximum(m2 - m1 * m1, 0.0) * NATIVE_SPP / (NATIVE_SPP - 1)
+    assert direct.mean() > 0.05 * np.abs(direct).max(), "the floor must be lit in view"
+    judge(f"normal_mapped_{seed} {w}x{h}", direct, np.square(own_sd @ SRGB_TO_XYZ.T), m1,
+          per_sample / NATIVE_SPP, tmp_path)
+
+
+# Where mapped normals turn away from the camera Mitsuba's own normalmap is no oracle: with its
+# flip of such normals (the default) it shades them mirrored, without it black; either way the
+# light depends on the view. These views are judged against a numpy integration instead.
+GRAZING_EXAMPLES = [(31, 32), (32, 32), (33, 48), (34, 48), (35, 64), (36, 64)]
+GRAZING_VIEW = (55.0, 70.0)     # degrees off the floor's normal: mapped normals face away
+# |gipipe / truth - 1| over the image, and per pixel for 99 % of the floor's pixels. With a
+# sun and camera rays through pixel centres the reference's direct light has no Monte Carlo
+# spread; what is left is float32 filtering of the map (the image ratio measured 1.00000 on
+# all six examples, every pixel channel within 2 %; the old reference failed all six).
+GRAZING_TOLERANCE, GRAZING_PIXEL_TOLERANCE = 0.003, 0.02
+
+
+def lambert_direct_truth(path: Path, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """(direct radiance (h, w, 3) at each pixel centre, mask of pixels whose centre ray meets
+    the mesh away from its outline) of a stage of `normal_mapped_stage` without the lamp:
+    albedo / pi * E_sun * max(n_mapped . l, 0) where the sun is above the surface, read with
+    usd-core and OpenImageIO alone (the map bilinear with texel centres at (i + 0.5) / n,
+    repeat-wrapped; tangent dp/du made orthogonal to the normal, bitangent n x tangent)."""
+    import OpenImageIO as oiio
+
+    stage = Usd.Stage.Open(str(path))
+    time = Usd.TimeCode.Default()
+    prim = stage.GetPrimAtPath("/World/Floor")
+    mesh = UsdGeom.Mesh(prim)
+    to_world = _matrix(mesh.ComputeLocalToWorldTransform(time))
+    local = np.array(mesh.GetPointsAttr().Get(time), np.float64)
+    points = local @ to_world[:3, :3].T + to_world[:3, 3]
+    st = np.array(UsdGeom.PrimvarsAPI(mesh).GetPrimvar("st").Get(time), np.float64)
+    counts = np.array(mesh.GetFaceVertexCountsAttr().Get(time))
+    indices = np.array(mesh.GetFaceVertexIndicesAttr().Get(time))
+    fan, start = [], 0
+    for count in counts:
+        face = indices[start:start + count]
+        fan += [(face[0], face[i], face[i + 1]) for i in range(1, count - 1)]
+        start += count
+    image = oiio.ImageInput.open(_normal_map(prim))
+    texels = image.read_image("uint8").astype(np.float64) / 255.0 * 2.0 - 1.0
+    image.close()
+    albedo = np.array(_surface_inputs(prim)[0], np.float64)
+    sun = stage.GetPrimAtPath("/World/Sun")
+    sun_to_world = _matrix(UsdGeom.Xformable(sun).ComputeLocalToWorldTransform(time))
+    to_sun = sun_to_world[:3, :3] @ np.array([0.0, 0.0, 1.0])
+    to_sun /= np.linalg.norm(to_sun)
+    irradiance = _scaled_emission(sun, time)
+
+    camera = UsdGeom.Camera(stage.GetPrimAtPath("/World/Camera")).GetCamera(time)
+    c2w = _matrix(camera.transform)
+    centres = (np.arange(width) + 0.5) / width
+    px, py = np.meshgrid(centres, centres)
+    rays = np.stack([(px - 0.5) * camera.horizontalAperture,
+                     (0.5 - py) * camera.verticalAperture,
+                     -np.full_like(px, camera.focalLength)], -1) @ c2w[:3, :3].T
+    eye = c2w[:3, 3]
+    radiance = np.zeros((width, width, 3))
+    inside = np.zeros((width, width), bool)
+    rows, cols = texels.shape[:2]
+    for a, b, c in fan:                          # Moeller-Trumbore against each triangle
+        e1, e2 = points[b] - points[a], points[c] - points[a]
+        p = np.cross(rays, e2)
+        det = p @ e1
+        q = np.cross(eye - points[a], e1)
+        u = ((eye - points[a]) * p).sum(-1) / det
+        v = (rays * q).sum(-1) / det
+        hit = (u > 1e-4) & (v > 1e-4) & (u + v < 1 - 1e-4) & ((q @ e2) / det > 0)
+        uv = (1 - u - v)[..., None] * st[a] + u[..., None] * st[b] + v[..., None] * st[c]
+        x = uv[..., 0] * cols - 0.5
+        y = (1.0 - uv[..., 1]) * rows - 0.5
+        x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+        fx, fy = (x - x0)[..., None], (y - y0)[..., None]
+        at = lambda r, k: texels[r % rows, k % cols]   # noqa: E731
+        n_t = ((1 - fy) * ((1 - fx) * at(y0, x0) + fx * at(y0, x0 + 1))
+               + fy * ((1 - fx) * at(y0 + 1, x0) + fx * at(y0 + 1, x0 + 1)))
+        n_t /= np.linalg.norm(n_t, axis=-1, keepdims=True)
+        normal = np.cross(e1, e2)
+        normal /= np.linalg.norm(normal)
+        # dp/du of the triangle (u = s): solve [e1 e2] = dp/d(s, t) [dst1 dst2].
+        dst = np.array([st[b] - st[a], st[c] - st[a]]).T
+        dp_du = np.array([e1, e2]).T @ np.linalg.inv(dst)[:, 0]
+        tangent = dp_du - normal * (normal @ dp_du)
+        tangent /= np.linalg.norm(tangent)
+        bitangent = np.cross(normal, tangent)
+        mapped = n_t[..., :1] * tangent + n_t[..., 1:2] * bitangent + n_t[..., 2:] * normal
+        lit = max(normal @ to_sun, 0.0) > 0
+        value = albedo / np.pi * irradiance * np.maximum(mapped @ to_sun, 0.0)[..., None] * lit
+        radiance[hit] = value[hit]
+        inside |= hit
+    return radiance, inside
+
+
+@pytest.mark.parametrize("seed, width", GRAZING_EXAMPLES[:NORMAL_MAP_COUNT],
+                         ids=[f"grazing-{w}px-seed{k}" for k, w in
+                              GRAZING_EXAMPLES[:NORMAL_MAP_COUNT]])
+def test_reference_normal_map_seen_at_grazing_matches_the_lambert_integral(seed, width,
+                                                                         tmp_path, monkeypatch):
+    """The generated normal-mapped floor under the sun alone, seen 55-70 degrees off its normal
+    (mapped normals turn away from the camera): gipipe's direct light is the numpy integral of
+    Lambert with the mapped normal within GRAZING_TOLERANCE (Mitsuba's normalmap, which gipipe
+    used before, read 1.1-1.5 x here)."""
+    from gipipe.backends.mitsuba.translate import set_variant
+    from gipipe.effects import EffectPlan
+
+    monkeypatch.setenv("GIPIPE_CACHE", str(tmp_path / "cache"))
+    set_variant("llvm_ad_rgb")
+    path = normal_mapped_stage(tmp_path / f"grazing_{seed}.usda", seed, width,
+                               view_tilt=GRAZING_VIEW, lamp=False)
+    truth, inside = lambert_direct_truth(path, width)
+    scene = load_stage(path, resolution=(width, width))
+    scene.effects = EffectPlan(frozenset({"direct"}), "authored")
+    result = render_scene(scene, "reference", spp=2, seed=seed, cache_dir="off",
+                          pixel_sampling="centre")
+    direct = result.aovs["direct"].data.astype(np.float64)
+    ratio = direct[inside].sum() / truth[inside].sum()
+    with np.errstate(divide="ignore", invalid="ignore"):
+        off = np.abs(direct[inside] / truth[inside] - 1.0)
+    close = np.mean((off <= GRAZING_PIXEL_TOLERANCE) | (np.abs(direct[inside] - truth[inside])
+                                                         <= 1e-3 * truth.max()))
+    print(f"grazing_{seed} {width}px: gipipe / truth {ratio:.5f} over {inside.sum()} pixels, "
+          f"{close:.2%} of pixel channels within {GRAZING_PIXEL_TOLERANCE:.0%}")
+    if abs(ratio - 1.0) > GRAZING_TOLERANCE or close < 0.99:
+        from gipipe.io.exr import write_layers
+
+        evidence = write_layers(tmp_path / f"grazing_{seed}_oracle.exr",
+                                {"gipipe": direct, "truth": truth})
+        pytest.fail(f"grazing_{seed}: gipipe / truth {ratio:.5f}, {close:.2%} of pixel "
+                    f"channels within {GRAZING_PIXEL_TOLERANCE:.0%}; images: {evidence}")
