@@ -81,10 +81,12 @@ def normal_png(path: Path, pattern) -> np.ndarray:
     return encoded.astype(np.float64) / 255.0 * 2.0 - 1.0
 
 
-def normal_mapped_quad(path: Path, pattern, axis: str, view: float) -> tuple[Path, np.ndarray]:
+def normal_mapped_quad(path: Path, pattern, axis: str, view: float,
+                       below: bool = False) -> tuple[Path, np.ndarray]:
     """The stage: the quad with the normal map, the sun ``SUN_TILT`` degrees off its normal
     turned about ``axis`` ("x" or "y"), the camera ``view`` degrees off it about the same axis
-    (the same side as the sun for positive angles), looking at the quad's centre."""
+    (the same side as the sun for positive angles), looking at the quad's centre. ``below``:
+    the quad double-sided, and the sun and camera turned half a turn about x (its back seen)."""
     stage = new_stage(path)
     look, surface = preview_material(stage, "Mapped", (ALBEDO,) * 3)
     texels = normal_png(path.parent / "normal.png", pattern)
@@ -97,13 +99,17 @@ def normal_mapped_quad(path: Path, pattern, axis: str, view: float) -> tuple[Pat
     texture.CreateInput("bias", Sdf.ValueTypeNames.Float4).Set(Gf.Vec4f(-1, -1, -1, 0))
     texture.CreateInput("sourceColorSpace", Sdf.ValueTypeNames.Token).Set("raw")
     surface.CreateInput("normal", Sdf.ValueTypeNames.Normal3f).ConnectToSource(output)
-    bind(grid_mesh(stage, "/World/Quad", 1, 1, half=(HALF, HALF)), look)
+    quad = grid_mesh(stage, "/World/Quad", 1, 1, half=(HALF, HALF))
+    quad.CreateDoubleSidedAttr(below)
+    bind(quad, look)
     light = UsdLux.DistantLight.Define(stage, "/World/Sun")
     light.CreateAngleAttr(0.0)
     light.CreateIntensityAttr(float(np.pi))
     camera = UsdGeom.Xformable(stage.GetPrimAtPath("/World/Camera"))
     camera.ClearXformOpOrder()
     for xformable, angle in ((UsdGeom.Xformable(light), SUN_TILT), (camera, view)):
+        if below:
+            xformable.AddRotateXOp(opSuffix="below").Set(180.0)
         op = xformable.AddRotateXOp() if axis == "x" else xformable.AddRotateYOp()
         op.Set(float(angle))
     camera.AddTranslateOp().Set(Gf.Vec3d(0, 0, DISTANCE))
@@ -135,9 +141,12 @@ def bilinear_repeat(texels: np.ndarray, s: np.ndarray, t: np.ndarray) -> np.ndar
             + fy * ((1 - fx) * at(y0 + 1, x0) + fx * at(y0 + 1, x0 + 1)))
 
 
-def lambert_truth(texels: np.ndarray, axis: str, view: float) -> tuple[np.ndarray, np.ndarray]:
-    """(direct radiance (H, W), mask of pixels whose centre ray meets the quad): numpy only."""
-    turn = rotation(axis, view)
+def lambert_truth(texels: np.ndarray, axis: str, view: float,
+                  below: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(direct radiance (H, W), mask of pixels whose centre ray meets the quad): numpy only.
+    ``below``: the back is seen and lit, and shades with the mapped normal reversed."""
+    half_turn = rotation("x", 180.0 if below else 0.0)
+    turn = half_turn @ rotation(axis, view)
     eye = turn @ np.array([0.0, 0.0, DISTANCE])
     centres = (np.arange(RESOLUTION) + 0.5) / RESOLUTION
     px, py = np.meshgrid(centres, centres)
@@ -152,9 +161,9 @@ def lambert_truth(texels: np.ndarray, axis: str, view: float) -> tuple[np.ndarra
     t = (hit[..., 1] + HALF) / (2 * HALF)
     n = bilinear_repeat(texels, s, t)
     n /= np.linalg.norm(n, axis=-1, keepdims=True)
-    to_sun = rotation(axis, SUN_TILT) @ np.array([0.0, 0.0, 1.0])
+    to_sun = half_turn @ rotation(axis, SUN_TILT) @ np.array([0.0, 0.0, 1.0])
     # Tangent +x (u grows with x), bitangent +y (v with y), normal +z: n is already in world.
-    radiance = ALBEDO * np.maximum(n @ to_sun, 0.0)
+    radiance = ALBEDO * np.maximum((-n if below else n) @ to_sun, 0.0)
     return np.where(inside, radiance, 0.0), inside
 
 
@@ -170,16 +179,17 @@ def render_direct(path: Path, name: str) -> tuple[np.ndarray, object]:
     return result.aovs["direct"].data[..., 0].astype(np.float64), result
 
 
-def direct_ratio(tmp_path: Path, name: str, pattern, axis: str, view: float) -> float:
+def direct_ratio(tmp_path: Path, name: str, pattern, axis: str, view: float,
+                 below: bool = False) -> float:
     """gipipe's direct light over the truth, summed over the pixels that see the quad (a
     one-pixel rim of the quad's outline left out: the rasteriser's coverage rule and float
     rounding may differ there)."""
     from scipy.ndimage import binary_erosion
 
-    folder = tmp_path / f"{name}_{axis}_{view:g}"
+    folder = tmp_path / f"{name}_{axis}_{view:g}{'_below' if below else ''}"
     folder.mkdir()
-    path, texels = normal_mapped_quad(folder / "quad.usda", pattern, axis, view)
-    truth, inside = lambert_truth(texels, axis, view)
+    path, texels = normal_mapped_quad(folder / "quad.usda", pattern, axis, view, below)
+    truth, inside = lambert_truth(texels, axis, view, below)
     direct, result = render_direct(path, name)
     if name == "reference":
         # What the variance layer holds is float rounding of S2 - S1^2 / N (measured 2.5e-9).
@@ -188,7 +198,8 @@ def direct_ratio(tmp_path: Path, name: str, pattern, axis: str, view: float) -> 
             f"a sun seen through pixel centres has no Monte Carlo spread (sd {spread:.2g})"
     core = binary_erosion(inside)
     ratio = direct[core].sum() / truth[core].sum()
-    print(f"{name} map {pattern.__name__} view {view:+g} deg about {axis}: gipipe / truth "
+    print(f"{name} map {pattern.__name__} view {view:+g} deg about {axis}"
+          f"{' (back face)' if below else ''}: gipipe / truth "
           f"{ratio:.5f} over {core.sum()} pixels")
     return ratio
 
@@ -213,6 +224,15 @@ def test_reference_ridged_normal_map_from_either_side(tmp_path, view):
     assert abs(ratio - 1.0) <= TOLERANCE["reference"]
 
 
+@pytest.mark.parametrize("view", (60.0, -60.0))
+def test_reference_double_sided_back_shades_with_the_reversed_mapped_normal(tmp_path, view):
+    """The ridged quad, double-sided, seen and lit from its back: the back shades with -n (the
+    G-buffer's convention; Mitsuba's twosided around its normalmap shades the mirror image
+    (n_x, n_y, -n_z), which swaps the lit and the dark ridges)."""
+    ratio = direct_ratio(tmp_path, "reference", ridged_map, "y", view, below=True)
+    assert abs(ratio - 1.0) <= TOLERANCE["reference"]
+
+
 # Every other backend producing direct light (the GL ones and the bake's view of its lightmaps).
 OTHER_DIRECT = [name for name in registered_backends(lambda backend: "direct" in backend.effects)
                 if name != "reference"]
@@ -220,11 +240,16 @@ OTHER_DIRECT = [name for name in registered_backends(lambda backend: "direct" in
 
 @pytest.mark.parametrize("name", OTHER_DIRECT)
 @pytest.mark.parametrize("case", [("smooth", "x", v) for v in VIEWS]
-                         + [("ridged", "y", v) for v in (60.0, -60.0)],
+                         + [(kind, "y", v) for kind in ("ridged", "back") for v in (60.0, -60.0)],
                          ids=lambda c: f"{c[0]}-{c[2]:+g}")
 def test_normal_mapped_direct_light_matches_the_integration_in_every_backend(tmp_path, name,
                                                                            case):
-    """The same views in every other backend that draws direct light, within GL_TOLERANCE."""
-    pattern = {"smooth": smooth_map, "ridged": ridged_map}[case[0]]
-    ratio = direct_ratio(tmp_path, name, pattern, case[1], case[2])
+    """The same views in every other backend that draws direct light, within GL_TOLERANCE, and
+    the ridged quad's double-sided back seen and lit from behind (it shades with -n; the
+    G-buffer's screen-space tangent used to flip there, shading the mirror image: 0.80 / 1.22)."""
+    if case[0] == "back" and name == "bake":
+        pytest.skip("the bake's texels hold one side's irradiance (docs/bake.md, Limitations): "
+                    "a double-sided back lit from behind reads its front's light")
+    pattern = {"smooth": smooth_map, "ridged": ridged_map, "back": ridged_map}[case[0]]
+    ratio = direct_ratio(tmp_path, name, pattern, case[1], case[2], case[0] == "back")
     assert abs(ratio - 1.0) <= GL_TOLERANCE

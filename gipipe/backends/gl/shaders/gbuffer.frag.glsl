@@ -51,6 +51,10 @@ vec3 gp_normal_mapped(vec3 n, vec3 t, vec3 dp_dx, vec3 dp_dy, vec2 duv_dx, vec2 
     vec3 dp2perp = cross(dp_dy, n);
     vec3 dp1perp = cross(n, dp_dx);
     vec3 dp_du = dp2perp * duv_dx.x + dp1perp * duv_dy.x;
+    // That is dp/du times the screen-to-surface Jacobian, whose sign flips on a back face (seen
+    // mirrored): undone here, so T is dp/du on either side and a back face's mapped normal is
+    // the front's reversed (main() negates it), as the reference shades it.
+    dp_du *= sign(dot(cross(dp_dx, dp_dy), n));
     vec3 tangent = dp_du - n * dot(n, dp_du);
     if (dot(tangent, tangent) <= 1e-20) return n;   // no uv gradient: keep the mesh normal
     tangent = normalize(tangent);
