@@ -9,9 +9,9 @@ gipipe: its value at every pixel centre whose ray meets the quad, compared throu
 of the image sums over those pixels.
 
 The view must not enter: Mitsuba's ``normalmap`` flips a mapped normal that turns away from the
-viewer (Schüssler et al. 2017's "flip"), which made the reference read 1.07 x the truth from 60
-degrees and 1.09 from 75, and 0.47 / 1.53 x the view from above on a ridged map seen from +60 /
--60 degrees (docs/reference.md, "Normal maps").
+viewer (Schüssler et al. 2017's "flip") and adds a terminator term, which made the reference
+read 0.993 / 1.147 / 1.448 x the truth from 0 / 60 / 75 degrees here, and 1.680 / 0.418 on the
+ridged map seen from +60 / -60 degrees (docs/reference.md, "Normal maps").
 """
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from pxr import Gf, Sdf, UsdGeom, UsdLux
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade
 
 import gipipe  # noqa: F401  (sets DRJIT_LIBLLVM_PATH before drjit loads)
 from gipipe.backends.registry import get_backend
@@ -91,10 +91,7 @@ def normal_mapped_quad(path: Path, pattern, axis: str, view: float,
     look, surface = preview_material(stage, "Mapped", (ALBEDO,) * 3)
     texels = normal_png(path.parent / "normal.png", pattern)
     output = texture_shader(stage, "/World/Looks/Mapped", "Normal", "./normal.png")
-    texture = stage.GetPrimAtPath("/World/Looks/Mapped/Normal")
-    from pxr import UsdShade
-
-    texture = UsdShade.Shader(texture)
+    texture = UsdShade.Shader(stage.GetPrimAtPath("/World/Looks/Mapped/Normal"))
     texture.CreateInput("scale", Sdf.ValueTypeNames.Float4).Set(Gf.Vec4f(2, 2, 2, 1))
     texture.CreateInput("bias", Sdf.ValueTypeNames.Float4).Set(Gf.Vec4f(-1, -1, -1, 0))
     texture.CreateInput("sourceColorSpace", Sdf.ValueTypeNames.Token).Set("raw")
@@ -210,7 +207,7 @@ VIEWS = (0.0, 60.0, 75.0)
 @pytest.mark.parametrize("view", VIEWS)
 def test_reference_normal_map_does_not_depend_on_the_view(tmp_path, view):
     """The smooth map seen from 0, 60 and 75 degrees: gipipe / truth is 1 within
-    TOLERANCE (it read 1.07 at 60 degrees and 1.09 at 75 before the view was taken out)."""
+    TOLERANCE (it read 0.993 / 1.147 / 1.448 with Mitsuba's normalmap)."""
     ratio = direct_ratio(tmp_path, "reference", smooth_map, "x", view)
     assert abs(ratio - 1.0) <= TOLERANCE["reference"]
 
@@ -218,8 +215,8 @@ def test_reference_normal_map_does_not_depend_on_the_view(tmp_path, view):
 @pytest.mark.parametrize("view", (60.0, -60.0))
 def test_reference_ridged_normal_map_from_either_side(tmp_path, view):
     """Ridges tilting up to 63 degrees, the sun 30 degrees off the normal across them, seen from
-    +60 and -60 degrees: gipipe / truth is 1 within TOLERANCE (0.47 / 1.53 times the view from
-    above, before)."""
+    +60 and -60 degrees: gipipe / truth is 1 within TOLERANCE (1.680 / 0.418 with Mitsuba's
+    normalmap)."""
     ratio = direct_ratio(tmp_path, "reference", ridged_map, "y", view)
     assert abs(ratio - 1.0) <= TOLERANCE["reference"]
 
@@ -253,3 +250,22 @@ def test_normal_mapped_direct_light_matches_the_integration_in_every_backend(tmp
     pattern = {"smooth": smooth_map, "ridged": ridged_map, "back": ridged_map}[case[0]]
     ratio = direct_ratio(tmp_path, name, pattern, case[1], case[2], case[0] == "back")
     assert abs(ratio - 1.0) <= GL_TOLERANCE
+
+
+@pytest.mark.parametrize("name", registered_backends(lambda backend: "direct" in backend.effects))
+def test_normal_map_decoding_to_zero_shades_with_the_mesh_normal(tmp_path, name):
+    """A map whose scale and bias make every normal (0, 0, 0) has no direction to shade with:
+    every backend falls back to the mesh normal (direct = albedo cos 30deg), with no NaN. The
+    G-buffer kept such texels at length 0, whose Toksvig length then made the quad black."""
+    path, _ = normal_mapped_quad(tmp_path / "zero.usda", smooth_map, "x", 0.0)
+    stage = Usd.Stage.Open(str(path))
+    texture = UsdShade.Shader(stage.GetPrimAtPath("/World/Looks/Mapped/Normal"))
+    texture.GetInput("scale").Set(Gf.Vec4f(0, 0, 0, 1))
+    texture.GetInput("bias").Set(Gf.Vec4f(0, 0, 0, 0))
+    stage.Save()
+    direct, _ = render_direct(path, name)
+    quad = direct[direct > 0]
+    expected = ALBEDO * math.cos(math.radians(SUN_TILT))
+    print(f"{name}: zero normal map, direct {quad.mean():.4f} (mesh normal {expected:.4f})")
+    assert np.isfinite(direct).all()
+    assert abs(quad.mean() / expected - 1) <= 0.005

@@ -246,8 +246,11 @@ def _upload_texture(ctx, texture, cache: dict, unit: bool = False):
     if key not in cache:
         values = texture_values(texture)
         if unit:
+            # A texel without a direction (zero length) is the unmapped normal (0, 0, 1), as in
+            # the reference's gipipe_normalmap; left at 0 its Toksvig length blackened it.
             length = np.linalg.norm(values, axis=2, keepdims=True)
-            values = np.ascontiguousarray(np.divide(values, length, out=np.zeros_like(values),
+            unmapped = np.broadcast_to(np.float32([0.0, 0.0, 1.0]), values.shape).copy()
+            values = np.ascontiguousarray(np.divide(values, length, out=unmapped,
                                                     where=length > 0), np.float32)
         h, w = values.shape[:2]
         gl_texture = ctx.texture((w, h), 3, values.tobytes(), dtype="f4")
