@@ -269,3 +269,59 @@ def test_normal_map_decoding_to_zero_shades_with_the_mesh_normal(tmp_path, name)
     print(f"{name}: zero normal map, direct {quad.mean():.4f} (mesh normal {expected:.4f})")
     assert np.isfinite(direct).all()
     assert abs(quad.mean() / expected - 1) <= 0.005
+
+
+@pytest.mark.parametrize("view", (0.0, 80.0, -80.0))
+def test_gipipe_normalmap_samples_by_its_own_pdf(view):
+    """The plugin's ``sample`` draws directions by its ``pdf`` (Mitsuba's chi^2 test over the
+    sphere, a mapped normal tilted 50 degrees, viewed from above and from 80 degrees on either
+    side, once beyond the mapped hemisphere), and its weight is eval / pdf (the albedo). The
+    three views give the same histogram: the view does not enter."""
+    import drjit as dr
+
+    from gipipe.backends.mitsuba.normalmap import PLUGIN, register
+    from gipipe.backends.mitsuba.translate import set_variant
+
+    mi = set_variant("llvm_ad_rgb")
+    from mitsuba.chi2 import ChiSquareTest, SphericalDomain
+
+    register()
+    tilt = math.radians(50.0)
+    encoded = (np.array([math.sin(tilt), 0.0, math.cos(tilt)]) + 1.0) / 2.0
+    bsdf = mi.load_dict({
+        "type": PLUGIN,
+        "normalmap": {"type": "bitmap", "raw": True,
+                      "bitmap": mi.Bitmap(np.broadcast_to(encoded, (2, 2, 3)).astype(np.float32))},
+        "bsdf": {"type": "twosided", "bsdf": {"type": "diffuse",
+                                             "reflectance": {"type": "rgb", "value": ALBEDO}}}})
+    a = math.radians(view)
+    wi = mi.Vector3f(math.sin(a), 0.0, math.cos(a))
+    ctx = mi.BSDFContext()
+
+    def interaction(n):
+        si = dr.zeros(mi.SurfaceInteraction3f, n)
+        si.n = mi.Normal3f(0.0, 0.0, 1.0)
+        si.sh_frame = mi.Frame3f(mi.Vector3f(0.0, 0.0, 1.0))
+        si.uv = mi.Point2f(0.5, 0.5)
+        si.wi = wi
+        return si
+
+    def sample(u, *args):
+        bs, weight = bsdf.sample(ctx, interaction(dr.width(u)), u[0], mi.Point2f(u[1], u[2]))
+        return bs.wo, dr.select(weight[0] > 0, 1.0, 0.0)
+
+    def pdf(wo, *args):
+        return bsdf.pdf(ctx, interaction(dr.width(wo)), wo)
+
+    chi2 = ChiSquareTest(domain=SphericalDomain(), sample_func=sample, pdf_func=pdf,
+                         sample_dim=3)
+    assert chi2.run(), chi2.messages
+    u = np.random.default_rng(3).random((3, 4096))
+    si = interaction(4096)
+    bs, weight = bsdf.sample(ctx, si, mi.Float(u[0]), mi.Point2f(u[1], u[2]))
+    value, density = bsdf.eval_pdf(ctx, si, bs.wo)
+    w, v, p = (np.asarray(x, np.float64) for x in (weight[0], value[0], density))
+    kept = p > 0
+    assert kept.mean() > 0.5
+    np.testing.assert_allclose(w[kept], v[kept] / p[kept], rtol=1e-4)
+    np.testing.assert_allclose(w[kept], ALBEDO, rtol=1e-4)
