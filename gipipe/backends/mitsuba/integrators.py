@@ -62,7 +62,7 @@ class AOIntegrator(mi.SamplingIntegrator):
         hit = mi.Bool(active) & si.is_valid()
         ng, ns = _facing(si, ray)
         ao = dr.select(hit, ao_sample(scene, si.p, ng, ns, sampler.next_2d(), self.radius,
-                                      hit_error(si, hit), hit), 1.0)
+                                      hit_error(si, hit), hit, back=-ray.d * si.t), 1.0)
         return mi.Spectrum(ao), mi.Bool(True), [mi.Float(ao)]
 
     def to_string(self):
@@ -119,12 +119,14 @@ class PathIntegrator(mi.SamplingIntegrator):
             bsdf = si.bsdf(ray)
             ng = dr.select(dr.dot(si.n, -ray.d) < 0, -si.n, si.n)
             p_error = hit_error(si, active_next)
+            back = -ray.d * si.t        # free space: the segment this ray arrived along
 
             # ---- next-event estimation, with gipipe's own shadow ray ----
             active_em = active_next & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
             ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(), False, active_em)
             active_em &= ds.pdf != 0
-            active_em &= ~ray_test_opaque(scene, spawn_shadow_ray(si.p, ng, ds, p_error), active_em)
+            active_em &= ~ray_test_opaque(scene, spawn_shadow_ray(si.p, ng, ds, p_error, back),
+                                          active_em)
             wo = si.to_local(ds.d)
 
             sample_1 = sampler.next_1d()
@@ -138,7 +140,7 @@ class PathIntegrator(mi.SamplingIntegrator):
 
             # ---- continue the path along the BSDF sample ----
             d_next = si.to_world(bsdf_sample.wo)
-            ray = spawn_ray(si.p, ng, d_next, p_error=p_error)
+            ray = spawn_ray(si.p, ng, d_next, p_error=p_error, back=back)
             throughput *= bsdf_weight
             prev_si = mi.Interaction3f(si.t, si.time, si.wavelengths, si.p, si.n)
             prev_bsdf_pdf = bsdf_sample.pdf

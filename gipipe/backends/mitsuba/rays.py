@@ -49,6 +49,24 @@ triangles) under a rotated parent, R = 2, camera 0.2 above it, the share of 24 x
 with a self-hit (AO < 1 at 64 spp) is 100% without the term, 99% at 1/16 of it, 15% at 1/8,
 0 from 1/4 up (and no baked texel below 1). On a triangle L AO radii across the offset is
 ~4e-7 L radii: occluders closer than ~1e-6 of the triangle's size are out of reach.
+
+Both offsets move the origin off the surface the ray leaves from, and only off that one. A hit
+point on a crease, where two surfaces meet (a floor and a wall of a closed box), lies in the
+other surface's plane too, and after rounding on either side of it: the floor's offset runs
+along the wall (at a right angle) or even into it (at an acute one), so half the rays towards
+the wall start on it or behind it and pass (AO 1.0 at a crease whose true AO is 0.5; 0.0 with
+Embree's robust mode, which then sees the wall's back from behind). A camera ray hits a crease
+exactly wherever a pixel centre lies on one, as on the image diagonals of a box seen from its
+symmetry plane (stages/cornell_box.usda: 27 pixels of the 96x72 reference read ~1.0 among
+neighbours near 0.5, and which ones followed Dr.Jit's vector width). What is known to be free
+space there is the segment the ray arrived along: nothing lies between the hit and where that
+ray came from. So a hit point that knows its arrival (``back``: the vector from the hit to the
+arriving ray's origin, ``-ray.d * si.t``) is moved back along it, after the offsets above, by
+    CREASE_BACKOFF * (largest per-axis offset + error bound)   (at most half of |back|)
+which puts it on the free side of any surface through the true hit point that the arriving ray
+crosses at more than ~(2 + sqrt 3) / CREASE_BACKOFF of a right angle (a plane it skims is
+still at its mercy, as it is in exact arithmetic). Only rays leaving to the side the ray came
+from take it; the bake's texel points arrive along no ray and keep the plain offsets.
 """
 from __future__ import annotations
 
@@ -64,6 +82,10 @@ INT_SCALE = 32.0
 # 1e-6, 5 / 30 / 55 % of the shadow rays to a sphere light 20 / 60 / 200 of its radii away hit
 # the light itself, and the bake's direct irradiance there read 7..14 % low.
 SHADOW_SHORTEN = 1e-3
+# A hit point's origin moves back along its arriving ray by this many times its largest
+# per-axis offset plus error (module doc, crease paragraph): an adjacent surface the ray crosses
+# at more than ~14 degrees from grazing is left behind the origin's free side.
+CREASE_BACKOFF = 16.0
 UNIT_ROUNDOFF = 2.0 ** -24                       # float32
 VERTEX_ERROR_GAMMA = 7 * UNIT_ROUNDOFF / (1 - 7 * UNIT_ROUNDOFF)   # pbrt-v4's gamma(7)
 
@@ -91,13 +113,15 @@ def hit_error(si, active=True):
     return dr.select(on_mesh, triangle_error(*corners), mi.Vector3f(0.0))
 
 
-def offset_ray_origin(p, ng, p_error=None):
+def offset_ray_origin(p, ng, p_error=None, back=None):
     """``p`` moved off its surface to the side ``ng`` points to (Listing 6-1, constants above),
-    then further along ``ng`` by pbrt's ``dot(|ng|, p_error)`` when ``p_error`` is given.
+    then further along ``ng`` by pbrt's ``dot(|ng|, p_error)`` when ``p_error`` is given, then
+    back along ``back`` (module doc: creases) where that lies on the same side.
 
     p: mi.Point3f hit points (float32, Mitsuba space); ng: mi.Vector3f geometric normals (unit)
     on the side the new ray leaves from; p_error: mi.Vector3f per-axis bound on the rounding
-    error of ``p`` (`hit_error`, `triangle_error`) or None. Returns an mi.Point3f.
+    error of ``p`` (`hit_error`, `triangle_error`) or None; back: mi.Vector3f from ``p`` to the
+    origin of the ray that found it (free space), or None. Returns an mi.Point3f.
     """
     out = []
     for axis in range(3):
@@ -109,24 +133,31 @@ def offset_ray_origin(p, ng, p_error=None):
         p_i = dr.reinterpret_array(mi.Float, bits + dr.select(pa < 0, -of_i, of_i))
         out.append(dr.select(dr.abs(pa) < ORIGIN, dr.fma(FLOAT_SCALE, na, pa), p_i))
     origin = mi.Point3f(out[0], out[1], out[2])
-    if p_error is None:
+    if p_error is not None:
+        # pbrt rounds p + d n away from the surface with NextFloatUp/Down; here the ulp offset
+        # just applied is already >= INT_SCALE ulps along the normal, far more than that rounding.
+        origin = dr.fma(dr.dot(dr.abs(ng), p_error), ng, origin)
+    if back is None:
         return origin
-    # pbrt rounds p + d n away from the surface with NextFloatUp/Down; here the ulp offset just
-    # applied is already >= INT_SCALE ulps along the normal, far more than that rounding.
-    along = dr.dot(dr.abs(ng), p_error)
-    return dr.fma(along, ng, origin)
+    moved = dr.abs(origin - p) + (p_error if p_error is not None else 0.0)
+    reach = dr.maximum(dr.maximum(moved.x, moved.y), moved.z)
+    length = dr.norm(back)
+    usable = (dr.dot(back, ng) > 0) & (length > 0) & dr.isfinite(length)
+    step = dr.minimum(CREASE_BACKOFF * reach, 0.5 * length)
+    return dr.select(usable, dr.fma(step / length, back, origin), origin)
 
 
-def spawn_ray(p, ng, d, maxt=dr.inf, p_error=None):
+def spawn_ray(p, ng, d, maxt=dr.inf, p_error=None, back=None):
     """A ray leaving the surface at ``p`` in direction ``d``, bounded by ``maxt``.
 
     p: mi.Point3f; ng: mi.Vector3f geometric normal (either orientation: the origin is offset to
     the side ``d`` leaves to); d: mi.Vector3f unit direction; maxt: mi.Float or float, Mitsuba-space
-    length; p_error: the rounding-error bound of ``p`` (`hit_error`), or None. Returns an
-    mi.Ray3f.
+    length; p_error: the rounding-error bound of ``p`` (`hit_error`), or None; back: the vector
+    from ``p`` to the origin of the ray that hit it (``-ray.d * si.t``: creases, module doc),
+    or None. Returns an mi.Ray3f.
     """
     side = dr.select(dr.dot(d, ng) >= 0, 1.0, -1.0)
-    origin = offset_ray_origin(p, ng * side, p_error)
+    origin = offset_ray_origin(p, ng * side, p_error, back)
     return mi.Ray3f(origin, d, mi.Float(maxt), mi.Float(0.0), dr.zeros(mi.Color0f))
 
 
@@ -150,16 +181,16 @@ def spawn_ray_to(p, ng, target, target_n=None, p_error=None):
                     dr.zeros(mi.Color0f))
 
 
-def spawn_shadow_ray(p, ng, ds, p_error=None):
+def spawn_shadow_ray(p, ng, ds, p_error=None, back=None):
     """The shadow ray of a sampled light direction ``ds`` (mi.DirectionSample3f) from ``p``.
 
     Lights at a finite distance (area, point) get a segment that stops short of the offset
     light sample; lights at infinity (directional, constant: ``ds.dist`` is inf) an
-    unbounded ray along ``ds.d``. p_error: as `spawn_ray`.
+    unbounded ray along ``ds.d``. p_error, back: as `spawn_ray`.
     """
     finite = dr.isfinite(ds.dist)
     side = dr.select(dr.dot(ds.d, ng) >= 0, 1.0, -1.0)
-    origin = offset_ray_origin(p, ng * side, p_error)
+    origin = offset_ray_origin(p, ng * side, p_error, back)
     toward = dr.select(dr.dot(ds.n, p - ds.p) >= 0, 1.0, -1.0)
     target = offset_ray_origin(ds.p, ds.n * toward)
     d = target - origin

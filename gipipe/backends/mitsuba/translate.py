@@ -122,7 +122,13 @@ def build_mitsuba_scene(scene, *, with_emitters: bool = True, materials: str = "
     started = time.perf_counter()
     centre, scale = scene_frame(scene)
     warnings: list[str] = []
-    objects: dict[str, object] = {"type": "scene"}
+    # Embree's default mode trades watertightness for speed: a ray through the shared edge of
+    # two triangles (a quad's diagonal, two walls' crease) can miss both, and which rays do
+    # depends on the packet width Dr.Jit's LLVM backend calls it with (16 lanes on AVX-512, 8
+    # on AVX2). Measured on stages/cornell_box.usda at 32x32, one ray per pixel centre: at 8
+    # lanes the crease pixel (30, 30) saw through the box; robust mode: no pixel at any width.
+    # (OptiX, the cuda variants, ignores the flag; its triangle test is watertight.)
+    objects: dict[str, object] = {"type": "scene", "embree_use_robust_intersections": True}
 
     mesh_lights = {l.mesh_index: l for l in scene.lights if l.type == "mesh"} if with_emitters \
         else {}
