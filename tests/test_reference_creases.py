@@ -5,7 +5,8 @@ The box is [-1, 1]^3, its six walls emissive (radiance 1) and facing in, with fl
 camera sits at its centre looking down -z through a square window of half-size 2 (tan of the
 half angle). A pixel on an image diagonal looks along x = +-y, so where its ray reaches a side
 wall it meets exactly the crease of two side walls, and where it reaches the back wall exactly
-that wall's triangulation diagonal. Two readings, each a known answer:
+one of that wall's diagonals (one of the two is the edge its quad is split along). Two
+readings, each a known answer:
 
     emission  A camera ray inside a closed box must hit a wall, and every wall faces it, so every
               pixel is exactly 1 (centre sampling: each sample is Le). A ray through an edge
@@ -15,7 +16,7 @@ that wall's triangulation diagonal. Two readings, each a known answer:
               AO radius from every other wall: AO is exactly 0.5 there, each sample a fair coin.
               A secondary ray that starts on the wrong side of the adjacent wall passes it (1.0)
               or hits its back (0.0). Judged per pixel within the Sidak-corrected z of the coin's
-              standard error 0.5 / sqrt(spp) over every pixel of every render.
+              standard error 0.5 / sqrt(spp) over the crease pixels of the three variants.
 
 Variants: six separate quads whose edges coincide (as most exported rooms are authored), one
 mesh of 8 shared points (welded), and the welded box and camera under a rotated, translated
@@ -23,9 +24,11 @@ parent (creases along no axis, far from the origin, met to within rounding). Eac
 renders in its own process with a fresh DRJIT_CACHE_DIR (tests/drjit_width.py); a width this
 machine cannot run is skipped with the reason.
 
-Before the fix (Embree's non-robust mode, offsets only along the hit surface's own normal) this
-reads, at 16x16: crease AO 1.0 at 16 and 8 lanes (and a crease pixel with emission 0 at 8 lanes
-on the Cornell box); the test's own measure is in docs/reference.md (Creases).
+On the code before (Embree's default mode, offsets along the hit surface's normal only) this
+failed at 16, 8 and 4 lanes: in every variant one camera ray saw no wall (emission 0), and all
+12 crease pixels of the unrotated boxes read AO 1.0. With Embree's robust mode alone they read
+0.0; with the move back along the arriving ray alone (`rays.offset_ray_origin`) the camera ray
+still escaped. About 4 s per width here (three 16x16 x 256 spp renders).
 """
 from __future__ import annotations
 
@@ -39,6 +42,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+import gipipe
+from drjit_width import available_widths
 
 ROOT = Path(__file__).resolve().parents[1]
 RESOLUTION = 16          # any square grid puts pixel centres on the diagonals
@@ -100,7 +106,7 @@ def build_box(path: Path, variant: str) -> Path:
 
 def crease_pixels(n: int = RESOLUTION) -> list[tuple[int, int]]:
     """(row, col) of the diagonal pixels whose centre ray meets a side-wall crease farther than
-    the AO radius (plus a margin) from the back wall; no other wall is within 2 of a crease."""
+    the AO radius (plus a margin) from the back wall; every other wall is 1.5 or more away."""
     pixels = []
     for i in range(n):
         a = abs(2.0 * (i + 0.5) / n - 1.0) * WINDOW_HALF   # |x| = |y| of the ray at z = -1
@@ -134,15 +140,14 @@ def stages(tmp_path_factory):
 
 @pytest.mark.parametrize("width", [16, 8, 4])
 def test_no_crease_ray_leaks(width, stages, tmp_path):
-    sys.path.insert(0, str(ROOT / "tests"))
-    from drjit_width import available_widths
-
     widths = available_widths()
     if width not in widths:
         pytest.skip(f"Dr.Jit cannot run {width} LLVM lanes here (available: {widths or 'none'})")
     jobs = [(str(stages[v]), str(tmp_path / f"{v}.npz")) for v in VARIANTS]
+    # The worker imports the gipipe this test process imported.
+    package_root = str(Path(gipipe.__file__).resolve().parents[1])
     env = dict(os.environ, DRJIT_CACHE_DIR=str(tmp_path / "drjit"),
-               GIPIPE_CACHE=str(tmp_path / "cache"), PYTHONPATH=str(ROOT))
+               GIPIPE_CACHE=str(tmp_path / "cache"), PYTHONPATH=package_root)
     done = subprocess.run([sys.executable, "-c", _WORKER, str(ROOT / "tests"), str(width),
                            json.dumps(jobs)], capture_output=True, text=True, env=env,
                           timeout=600)

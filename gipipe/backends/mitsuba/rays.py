@@ -53,20 +53,25 @@ with a self-hit (AO < 1 at 64 spp) is 100% without the term, 99% at 1/16 of it, 
 Both offsets move the origin off the surface the ray leaves from, and only off that one. A hit
 point on a crease, where two surfaces meet (a floor and a wall of a closed box), lies in the
 other surface's plane too, and after rounding on either side of it: the floor's offset runs
-along the wall (at a right angle) or even into it (at an acute one), so half the rays towards
-the wall start on it or behind it and pass (AO 1.0 at a crease whose true AO is 0.5; 0.0 with
-Embree's robust mode, which then sees the wall's back from behind). A camera ray hits a crease
-exactly wherever a pixel centre lies on one, as on the image diagonals of a box seen from its
-symmetry plane (stages/cornell_box.usda: 27 pixels of the 96x72 reference read ~1.0 among
-neighbours near 0.5, and which ones followed Dr.Jit's vector width). What is known to be free
-space there is the segment the ray arrived along: nothing lies between the hit and where that
-ray came from. So a hit point that knows its arrival (``back``: the vector from the hit to the
-arriving ray's origin, ``-ray.d * si.t``) is moved back along it, after the offsets above, by
+along the wall (a right angle) or into it (an acute one), so rays towards the wall start on it
+or behind it and pass (AO 1.0 at a crease whose true AO is 0.5; 0.0 with Embree's robust mode,
+which then sees the wall's back). A camera ray hits a crease exactly wherever a pixel centre
+lies on one, as on the image diagonals of a box seen from its symmetry plane
+(stages/cornell_box.usda at 96x72: 23 crease pixels read ~1.0 among neighbours near 0.5). What
+is known to be free space there is the segment the ray arrived along. So a hit point that knows
+its arrival (``back``: the vector from the hit to the arriving ray's origin, ``-ray.d * si.t``)
+moves back along it, after the offsets above, by
     CREASE_BACKOFF * (largest per-axis offset + error bound)   (at most half of |back|)
-which puts it on the free side of any surface through the true hit point that the arriving ray
-crosses at more than ~(2 + sqrt 3) / CREASE_BACKOFF of a right angle (a plane it skims is
-still at its mercy, as it is in exact arithmetic). Only rays leaving to the side the ray came
-from take it; the bake's texel points arrive along no ray and keep the plain offsets.
+for rays leaving to the side the ray came from (the bake's texel points arrive along no ray and
+keep the plain offsets). CREASE_BACKOFF = 16, measured on wedges (two 40 x 40 or 400 x 400
+quads meeting at an interior angle, randomly rotated; camera rays from 0.3 .. 5 AO radii aimed
+at random crease points; AO rays uniform over the hemisphere; a ray is wrong when it is
+occluded inside the free wedge or escapes into a wall; 3 runs of 24.5k rays per angle). Share
+wrong without the move: 100 % at 10 .. 45 degrees, 11 .. 25 % at 90, 0 from 135. At 16: 0 ..
+0.06 % from 90 to 160 (grazing rays over-offset on the 400-unit quads), 0 .. 1.6 % at 45, 0 ..
+4.9 % at 20, 8 .. 11 % at 10. At 8: 1.2 .. 18 % at 45. At 32: 0 .. 0.02 % at 20 and 45, 1 % at
+10, but the lift grows: two 200 x 200 parallel quads (tests/test_ray_offsets.py, same random
+numbers) read AO 0.2471 without the move, 0.2468 at 16, 0.2465 at 32 (exact: 0.25).
 """
 from __future__ import annotations
 
@@ -83,8 +88,7 @@ INT_SCALE = 32.0
 # the light itself, and the bake's direct irradiance there read 7..14 % low.
 SHADOW_SHORTEN = 1e-3
 # A hit point's origin moves back along its arriving ray by this many times its largest
-# per-axis offset plus error (module doc, crease paragraph): an adjacent surface the ray crosses
-# at more than ~14 degrees from grazing is left behind the origin's free side.
+# per-axis offset plus error (module doc, the crease paragraph: measured on wedges).
 CREASE_BACKOFF = 16.0
 UNIT_ROUNDOFF = 2.0 ** -24                       # float32
 VERTEX_ERROR_GAMMA = 7 * UNIT_ROUNDOFF / (1 - 7 * UNIT_ROUNDOFF)   # pbrt-v4's gamma(7)
