@@ -60,18 +60,25 @@ lies on one, as on the image diagonals of a box seen from its symmetry plane
 (stages/cornell_box.usda at 96x72: 23 crease pixels read ~1.0 among neighbours near 0.5). What
 is known to be free space there is the segment the ray arrived along. So a hit point that knows
 its arrival (``back``: the vector from the hit to the arriving ray's origin, ``-ray.d * si.t``)
-moves back along it, after the offsets above, by
-    CREASE_BACKOFF * (largest per-axis offset + error bound)   (at most half of |back|)
-for rays leaving to the side the ray came from (the bake's texel points arrive along no ray and
-keep the plain offsets). CREASE_BACKOFF = 16, measured on wedges (two 40 x 40 or 400 x 400
-quads meeting at an interior angle, randomly rotated; camera rays from 0.3 .. 5 AO radii aimed
-at random crease points; AO rays uniform over the hemisphere; a ray is wrong when it is
-occluded inside the free wedge or escapes into a wall; 3 runs of 24.5k rays per angle). Share
-wrong without the move: 100 % at 10 .. 45 degrees, 11 .. 25 % at 90, 0 from 135. At 16: 0 ..
-0.06 % from 90 to 160 (grazing rays over-offset on the 400-unit quads), 0 .. 1.6 % at 45, 0 ..
-4.9 % at 20, 8 .. 11 % at 10. At 8: 1.2 .. 18 % at 45. At 32: 0 .. 0.02 % at 20 and 45, 1 % at
-10, but the lift grows: two 200 x 200 parallel quads (tests/test_ray_offsets.py, same random
-numbers) read AO 0.2471 without the move, 0.2468 at 16, 0.2465 at 32 (exact: 0.25).
+leaves from a point on that segment instead: moved back along it by the step that lifts it off
+its own surface as far as the offsets above do (their lift along ``ng`` / the cosine of the
+arrival), so a flat surface's rays start exactly as high as before and only the way there
+changes. Two caps: half the arriving segment, and CREASE_BACKOFF times the largest per-axis
+offset plus error bound; a ray arriving too grazingly for that gets the rest of its lift from
+the offsets above (scaled down). Only rays leaving to the side the ray came from take it; the
+bake's texel points arrive along no ray and keep the plain offsets.
+
+Measured on wedges (two 40 x 40 or 400 x 400 quads meeting at an interior angle, randomly
+rotated; camera rays from 0.3 .. 5 AO radii aimed at random crease points; AO rays uniform over
+the hemisphere; a ray is wrong when it is occluded inside the free wedge or escapes into a wall;
+3 runs of 24.5k rays per angle). Wrong without the move: 100 % at 10 .. 45 degrees, 11 .. 25 %
+at 90, none from 135. With it: none from 10 to 160 degrees at CREASE_BACKOFF = 64; at 16, 0
+.. 1.3 % at 10 degrees (the cap binding) and none from 20; at 4, 0.04 .. 21 % at 45 and 15 ..
+96 % below. An
+earlier form that moved back by a fixed 16 times the offset after the full normal offset left
+1.6 % wrong at 45 degrees and 4.9 % at 20, and its extra lift moved two 200 x 200 parallel
+quads (tests/test_ray_offsets.py) from AO 0.2471 to 0.2468; this form reads 0.2471 (same random
+numbers; exact 0.25, SE 0.0011).
 """
 from __future__ import annotations
 
@@ -87,9 +94,10 @@ INT_SCALE = 32.0
 # 1e-6, 5 / 30 / 55 % of the shadow rays to a sphere light 20 / 60 / 200 of its radii away hit
 # the light itself, and the bake's direct irradiance there read 7..14 % low.
 SHADOW_SHORTEN = 1e-3
-# A hit point's origin moves back along its arriving ray by this many times its largest
-# per-axis offset plus error (module doc, the crease paragraph: measured on wedges).
-CREASE_BACKOFF = 16.0
+# How far back along its arriving ray a hit point's origin may move, in units of its largest
+# per-axis offset plus error: the cap only binds for rays arriving within ~1/64 rad of grazing
+# (module doc, creases: measured on wedges of 10 .. 160 degrees).
+CREASE_BACKOFF = 64.0
 UNIT_ROUNDOFF = 2.0 ** -24                       # float32
 VERTEX_ERROR_GAMMA = 7 * UNIT_ROUNDOFF / (1 - 7 * UNIT_ROUNDOFF)   # pbrt-v4's gamma(7)
 
@@ -119,8 +127,9 @@ def hit_error(si, active=True):
 
 def offset_ray_origin(p, ng, p_error=None, back=None):
     """``p`` moved off its surface to the side ``ng`` points to (Listing 6-1, constants above),
-    then further along ``ng`` by pbrt's ``dot(|ng|, p_error)`` when ``p_error`` is given, then
-    back along ``back`` (module doc: creases) where that lies on the same side.
+    then further along ``ng`` by pbrt's ``dot(|ng|, p_error)`` when ``p_error`` is given; with
+    ``back`` on that side, the point as high on the arriving segment instead (module doc:
+    creases).
 
     p: mi.Point3f hit points (float32, Mitsuba space); ng: mi.Vector3f geometric normals (unit)
     on the side the new ray leaves from; p_error: mi.Vector3f per-axis bound on the rounding
@@ -143,12 +152,19 @@ def offset_ray_origin(p, ng, p_error=None, back=None):
         origin = dr.fma(dr.dot(dr.abs(ng), p_error), ng, origin)
     if back is None:
         return origin
-    moved = dr.abs(origin - p) + (p_error if p_error is not None else 0.0)
+    # Leave from the arriving segment (free space) at the point as high above the surface as
+    # ``origin``; what a capped step leaves short of that lift comes from ``offset``, scaled.
+    offset = origin - p
+    lift = dr.dot(offset, ng)
+    moved = dr.abs(offset) + (p_error if p_error is not None else 0.0)
     reach = dr.maximum(dr.maximum(moved.x, moved.y), moved.z)
     length = dr.norm(back)
-    usable = (dr.dot(back, ng) > 0) & (length > 0) & dr.isfinite(length)
-    step = dr.minimum(CREASE_BACKOFF * reach, 0.5 * length)
-    return dr.select(usable, dr.fma(step / length, back, origin), origin)
+    wi = back / length
+    cos_in = dr.dot(wi, ng)
+    usable = (cos_in > 0) & (length > 0) & dr.isfinite(length) & (lift > 0)
+    step = dr.minimum(dr.minimum(lift / cos_in, CREASE_BACKOFF * reach), 0.5 * length)
+    rest = dr.maximum(0.0, 1.0 - step * cos_in / lift)
+    return dr.select(usable, p + step * wi + rest * offset, origin)
 
 
 def spawn_ray(p, ng, d, maxt=dr.inf, p_error=None, back=None):
