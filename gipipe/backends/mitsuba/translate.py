@@ -126,8 +126,9 @@ def build_mitsuba_scene(scene, *, with_emitters: bool = True, materials: str = "
     # two triangles (a quad's diagonal, two walls' crease) can miss both, and which rays do
     # depends on the packet width Dr.Jit's LLVM backend calls it with (16 lanes on AVX-512, 8
     # on AVX2). Measured on stages/cornell_box.usda at 32x32, one ray per pixel centre: at 8
-    # lanes the crease pixel (30, 30) saw through the box; robust mode: no pixel at any width.
-    # (OptiX, the cuda variants, ignores the flag; its triangle test is watertight.)
+    # lanes the crease pixel (30, 30) saw through the box; robust mode: no pixel at any width
+    # (and tests/test_reference_creases.py saw welded meshes leak as well as separate quads).
+    # The cuda variants (OptiX) ignore the flag.
     objects: dict[str, object] = {"type": "scene", "embree_use_robust_intersections": True}
 
     mesh_lights = {l.mesh_index: l for l in scene.lights if l.type == "mesh"} if with_emitters \
