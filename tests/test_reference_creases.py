@@ -195,3 +195,90 @@ def test_the_crease_pixels_are_on_creases(stages):
         t_x, t_y = (1.0 - abs(o[0])) / abs(d[0]), (1.0 - abs(o[1])) / abs(d[1])
         assert abs(t_x - t_y) < 1e-12 * t_x, pixel
         assert o[2] + t_x * d[2] > -1.0 + AO_RADIUS, pixel
+
+
+# --------------------------------------------------------------------------------------------
+# Any crease angle: rays from a camera hit on the crease of a wedge start on its free side
+# --------------------------------------------------------------------------------------------
+
+WEDGE_DEGREES = (10, 20, 45, 90, 135, 160)
+WEDGE_RAYS = 4096
+
+
+def _rotation(rng) -> np.ndarray:
+    q = rng.normal(size=4)
+    a, b, c, d = q / np.linalg.norm(q)
+    return np.array([[a * a + b * b - c * c - d * d, 2 * (b * c - a * d), 2 * (b * d + a * c)],
+                     [2 * (b * c + a * d), a * a - b * b + c * c - d * d, 2 * (c * d - a * b)],
+                     [2 * (b * d - a * c), 2 * (c * d + a * b), a * a - b * b - c * c + d * d]])
+
+
+def _wedge_wrong_rays(degrees: float, size: float, seed: int, back: bool) -> tuple[int, int]:
+    """(wrong, judged) AO-style rays from camera hits on a wedge's crease, in Mitsuba space.
+
+    Two size x size quads meet along a crease at ``degrees`` (interior angle), randomly rotated,
+    the camera at the origin 0.3 .. 5 units inside along the bisector; each camera ray aims at a
+    random crease point, and from its hit one ray of length 1 leaves uniformly over the
+    hemisphere (`rays.spawn_ray`, with or without ``back``). Exact answer: a direction inside
+    the wedge is free for that length (the quads reach far past it), any other is blocked at
+    once. Directions within 1e-3 of either plane are not judged."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from gipipe.backends.mitsuba.rays import hit_error, spawn_ray
+
+    rng = np.random.default_rng(seed)
+    theta = math.radians(degrees)
+    rotation = _rotation(rng)
+    bisector = np.array([math.cos(theta / 2), math.sin(theta / 2), 0.0])
+    viewer = rng.uniform(0.3, 5.0) * bisector + [0.0, 0.0, rng.uniform(-2.0, 2.0)]
+    crease = -(rotation @ viewer)            # the crease's local origin; the camera at 0
+    half = size / 2
+    floor = [(0, 0, -half), (size, 0, -half), (size, 0, half), (0, 0, half)]
+    wall_dir = size * np.array([math.cos(theta), math.sin(theta), 0.0])
+    wall = [(0, 0, -half), (0, 0, half), wall_dir + [0, 0, half], wall_dir - [0, 0, half]]
+    vertices = (np.asarray(floor + wall, np.float64) @ rotation.T + crease).astype(np.float32)
+    mesh = mi.Mesh("wedge", 8, 4)
+    params = mi.traverse(mesh)
+    params["vertex_positions"] = mi.Float(vertices.ravel())
+    params["faces"] = mi.UInt32([0, 1, 2, 0, 2, 3, 4, 5, 6, 4, 6, 7])
+    params.update()
+    scene = mi.load_dict({"type": "scene", "wedge": mesh,
+                          "embree_use_robust_intersections": True})
+    inward = [rotation @ [0.0, 1.0, 0.0], rotation @ [math.sin(theta), -math.cos(theta), 0.0]]
+
+    along = rng.uniform(-3.0, 3.0, WEDGE_RAYS)
+    target = np.outer(along, rotation @ [0.0, 0.0, 1.0]) + crease
+    d0 = (target / np.linalg.norm(target, axis=1, keepdims=True)).astype(np.float32)
+    ray = mi.Ray3f(mi.Point3f(0.0, 0.0, 0.0), mi.Vector3f(*(mi.Float(d0[:, k]) for k in range(3))))
+    si = scene.ray_intersect(ray)
+    hit = si.is_valid()
+    ng = dr.select(dr.dot(si.n, -ray.d) < 0, -si.n, si.n)
+    u = mi.Point2f(*(mi.Float(rng.random(WEDGE_RAYS).astype(np.float32)) for _ in range(2)))
+    d = mi.Frame3f(ng).to_world(mi.warp.square_to_uniform_hemisphere(u))
+    secondary = spawn_ray(si.p, ng, d, 1.0, hit_error(si, hit), -ray.d * si.t if back else None)
+    blocked = np.asarray(scene.ray_test(secondary, hit))
+    dirs = np.stack([np.asarray(d[k], np.float64) for k in range(3)], axis=1)
+    cosines = np.stack([dirs @ n for n in inward], axis=1)
+    free = (cosines > 0).all(axis=1)
+    judged = np.asarray(hit) & (np.abs(cosines) > 1e-3).all(axis=1)
+    assert np.asarray(hit).all(), "a camera ray missed the wedge"
+    return int((judged & (blocked == free)).sum()), int(judged.sum())
+
+
+@pytest.mark.parametrize("size", [40.0, 400.0])
+def test_rays_from_any_crease_start_on_its_free_side(size):
+    """No AO ray from a crease hit lands on the wrong side of either wall, from 10 to 160
+    degrees, on quads 40 and 400 AO radii across (`rays.offset_ray_origin` with ``back``).
+    Without ``back`` (the offsets along the hit surface's normal only) every ray from a 10, 20
+    or 45 degree crease is wrong, and 11 .. 25 % at 90: checked here too, so the wedge reads."""
+    import gipipe.backends.mitsuba.translate as translate
+
+    translate.set_variant()
+    wrong = {}
+    for degrees in WEDGE_DEGREES:
+        counts = [_wedge_wrong_rays(degrees, size, seed, back=True) for seed in (1, 2)]
+        wrong[degrees] = (sum(w for w, _ in counts), sum(n for _, n in counts))
+    assert all(w == 0 for w, _ in wrong.values()), wrong
+    plain = [_wedge_wrong_rays(degrees, size, 1, back=False) for degrees in (20, 90)]
+    assert plain[0][0] > 0.9 * plain[0][1] and plain[1][0] > 0.05 * plain[1][1], plain

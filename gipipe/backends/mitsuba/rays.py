@@ -78,7 +78,10 @@ at 90, none from 135. With it: none from 10 to 160 degrees at CREASE_BACKOFF = 6
 earlier form that moved back by a fixed 16 times the offset after the full normal offset left
 1.6 % wrong at 45 degrees and 4.9 % at 20, and its extra lift moved two 200 x 200 parallel
 quads (tests/test_ray_offsets.py) from AO 0.2471 to 0.2468; this form reads 0.2471 (same random
-numbers; exact 0.25, SE 0.0011).
+numbers; exact 0.25, SE 0.0011). Ten more runs per angle (tests/test_reference_creases.py,
+which checks two of them): none wrong from 5 to 175 degrees on 40- and 400-unit quads, 0.02 %
+on 4000-unit ones (vertex rounding 1e-3 there: rays within 1e-3 of a plane stay unjudged, the
+lift is not).
 """
 from __future__ import annotations
 
