@@ -80,8 +80,8 @@ earlier form that moved back by a fixed 16 times the offset after the full norma
 quads (tests/test_ray_offsets.py) from AO 0.2471 to 0.2468; this form reads 0.2471 (same random
 numbers; exact 0.25, SE 0.0011). Ten more runs per angle (tests/test_reference_creases.py,
 which checks two of them): none wrong from 5 to 175 degrees on 40- and 400-unit quads, 0.02 %
-on 4000-unit ones (vertex rounding 1e-3 there: rays within 1e-3 of a plane stay unjudged, the
-lift is not).
+on 4000-unit ones (there the vertices round by ~1e-3, as much as the grazing band of 1e-3 the
+judge leaves out, so a few grazing rays count).
 """
 from __future__ import annotations
 
