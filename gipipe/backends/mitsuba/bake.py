@@ -61,7 +61,7 @@ from gipipe.backends.base import (Backend, RenderResult, Settings, ao_radius_set
                                   resolve_ao_radius, setting)
 from gipipe.errors import BackendUnavailable, GipipeError
 
-BAKE_VERSION = 8              # bump when a change alters baked values (invalidates caches);
+BAKE_VERSION = 9              # bump when a change alters baked values (invalidates caches);
                               # 3: the camera-relative Mitsuba frame (translate.py);
                               # 4: xatlas sees each mesh instance in its own frame (atlas.py)
                               # 5: ray offsets bounded by the triangle's vertex rounding, shadow
@@ -72,6 +72,8 @@ BAKE_VERSION = 8              # bump when a change alters baked values (invalida
                               #    form): irradiance moves by float rounding (<= 6e-8)
                               # 8: normal-mapped surfaces reflect bounce light with
                               #    gipipe_normalmap (normalmap.py), not Mitsuba's normalmap
+                              # 9: Embree's robust (watertight) intersection (translate.py):
+                              #    texels move by float rounding (mean relative 1e-8)
 MAX_BOUNCES = 4
 # Dr.Jit bytes per lane (texel x sample): each kernel is fused (rays, BSDFs and emitters stay in
 # registers), so what is materialised per lane is the sample value and its square before the

@@ -37,8 +37,10 @@ def cache_root(setting: str = "") -> Path | None:
 # power heuristic in its overflow-free form, no NaN from light samples that graze a rect light,
 # and Scene.digest over every record field; 6: the pixel_sampling setting, "centre" for every
 # reference gipipe score renders; "box" renders the same pixels as 5; 7: normal maps shade
-# with gipipe_normalmap, whose diffuse light does not depend on the view, normalmap.py).
-REFERENCE_VERSION = 7
+# with gipipe_normalmap, whose diffuse light does not depend on the view, normalmap.py; 8: no
+# ray through a crease leaks, Embree's robust mode and secondary rays leaving from their
+# arriving segment, gipipe/backends/mitsuba/rays.py).
+REFERENCE_VERSION = 8
 
 
 def cache_key(scene, settings, plan) -> str:

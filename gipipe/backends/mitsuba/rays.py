@@ -49,6 +49,39 @@ triangles) under a rotated parent, R = 2, camera 0.2 above it, the share of 24 x
 with a self-hit (AO < 1 at 64 spp) is 100% without the term, 99% at 1/16 of it, 15% at 1/8,
 0 from 1/4 up (and no baked texel below 1). On a triangle L AO radii across the offset is
 ~4e-7 L radii: occluders closer than ~1e-6 of the triangle's size are out of reach.
+
+Both offsets move the origin off the surface the ray leaves from, and only off that one. A hit
+point on a crease, where two surfaces meet (a floor and a wall of a closed box), lies in the
+other surface's plane too, and after rounding on either side of it: the floor's offset runs
+along the wall (a right angle) or into it (an acute one), so rays towards the wall start on it
+or behind it and pass (AO 1.0 at a crease whose true AO is 0.5; 0.0 with Embree's robust mode,
+which then sees the wall's back). A camera ray hits a crease exactly wherever a pixel centre
+lies on one, as on the image diagonals of a box seen from its symmetry plane
+(stages/cornell_box.usda at 96x72: 23 crease pixels read ~1.0 among neighbours near 0.5). What
+is known to be free space there is the segment the ray arrived along. So a hit point that knows
+its arrival (``back``: the vector from the hit to the arriving ray's origin, ``-ray.d * si.t``)
+leaves from a point on that segment instead: moved back along it by the step that lifts it off
+its own surface as far as the offsets above do (their lift along ``ng`` / the cosine of the
+arrival), so a flat surface's rays start exactly as high as before and only the way there
+changes. Two caps: half the arriving segment, and CREASE_BACKOFF times the largest per-axis
+offset plus error bound; a ray arriving too grazingly for that gets the rest of its lift from
+the offsets above (scaled down). Only rays leaving to the side the ray came from take it; the
+bake's texel points arrive along no ray and keep the plain offsets.
+
+Measured on wedges (two 40 x 40 or 400 x 400 quads meeting at an interior angle, randomly
+rotated; camera rays from 0.3 .. 5 AO radii aimed at random crease points; AO rays uniform over
+the hemisphere; a ray is wrong when it is occluded inside the free wedge or escapes into a wall;
+3 runs of 24.5k rays per angle). Wrong without the move: 100 % at 10 .. 45 degrees, 11 .. 25 %
+at 90, none from 135. With it: none from 10 to 160 degrees at CREASE_BACKOFF = 64; at 16, 0
+.. 1.3 % at 10 degrees (the cap binding) and none from 20; at 4, 0.04 .. 21 % at 45 and 15 ..
+96 % below. An
+earlier form that moved back by a fixed 16 times the offset after the full normal offset left
+1.6 % wrong at 45 degrees and 4.9 % at 20, and its extra lift moved two 200 x 200 parallel
+quads (tests/test_ray_offsets.py) from AO 0.2471 to 0.2468; this form reads 0.2471 (same random
+numbers; exact 0.25, SE 0.0011). Ten more runs per angle (tests/test_reference_creases.py,
+which checks two of them): none wrong from 5 to 175 degrees on 40- and 400-unit quads, 0.02 %
+on 4000-unit ones (there the vertices round by ~1e-3, as much as the grazing band of 1e-3 the
+judge leaves out, so a few grazing rays count).
 """
 from __future__ import annotations
 
@@ -64,6 +97,10 @@ INT_SCALE = 32.0
 # 1e-6, 5 / 30 / 55 % of the shadow rays to a sphere light 20 / 60 / 200 of its radii away hit
 # the light itself, and the bake's direct irradiance there read 7..14 % low.
 SHADOW_SHORTEN = 1e-3
+# How far back along its arriving ray a hit point's origin may move, in units of its largest
+# per-axis offset plus error: the cap only binds for rays arriving within ~1/64 rad of grazing
+# (module doc, creases: measured on wedges of 10 .. 160 degrees).
+CREASE_BACKOFF = 64.0
 UNIT_ROUNDOFF = 2.0 ** -24                       # float32
 VERTEX_ERROR_GAMMA = 7 * UNIT_ROUNDOFF / (1 - 7 * UNIT_ROUNDOFF)   # pbrt-v4's gamma(7)
 
@@ -91,13 +128,16 @@ def hit_error(si, active=True):
     return dr.select(on_mesh, triangle_error(*corners), mi.Vector3f(0.0))
 
 
-def offset_ray_origin(p, ng, p_error=None):
+def offset_ray_origin(p, ng, p_error=None, back=None):
     """``p`` moved off its surface to the side ``ng`` points to (Listing 6-1, constants above),
-    then further along ``ng`` by pbrt's ``dot(|ng|, p_error)`` when ``p_error`` is given.
+    then further along ``ng`` by pbrt's ``dot(|ng|, p_error)`` when ``p_error`` is given; with
+    ``back`` on that side, the point as high on the arriving segment instead (module doc:
+    creases).
 
     p: mi.Point3f hit points (float32, Mitsuba space); ng: mi.Vector3f geometric normals (unit)
     on the side the new ray leaves from; p_error: mi.Vector3f per-axis bound on the rounding
-    error of ``p`` (`hit_error`, `triangle_error`) or None. Returns an mi.Point3f.
+    error of ``p`` (`hit_error`, `triangle_error`) or None; back: mi.Vector3f from ``p`` to the
+    origin of the ray that found it (free space), or None. Returns an mi.Point3f.
     """
     out = []
     for axis in range(3):
@@ -109,24 +149,38 @@ def offset_ray_origin(p, ng, p_error=None):
         p_i = dr.reinterpret_array(mi.Float, bits + dr.select(pa < 0, -of_i, of_i))
         out.append(dr.select(dr.abs(pa) < ORIGIN, dr.fma(FLOAT_SCALE, na, pa), p_i))
     origin = mi.Point3f(out[0], out[1], out[2])
-    if p_error is None:
+    if p_error is not None:
+        # pbrt rounds p + d n away from the surface with NextFloatUp/Down; here the ulp offset
+        # just applied is already >= INT_SCALE ulps along the normal, far more than that rounding.
+        origin = dr.fma(dr.dot(dr.abs(ng), p_error), ng, origin)
+    if back is None:
         return origin
-    # pbrt rounds p + d n away from the surface with NextFloatUp/Down; here the ulp offset just
-    # applied is already >= INT_SCALE ulps along the normal, far more than that rounding.
-    along = dr.dot(dr.abs(ng), p_error)
-    return dr.fma(along, ng, origin)
+    # Leave from the arriving segment (free space) at the point as high above the surface as
+    # ``origin``; what a capped step leaves short of that lift comes from ``offset``, scaled.
+    offset = origin - p
+    lift = dr.dot(offset, ng)
+    moved = dr.abs(offset) + (p_error if p_error is not None else 0.0)
+    reach = dr.maximum(dr.maximum(moved.x, moved.y), moved.z)
+    length = dr.norm(back)
+    wi = back / length
+    cos_in = dr.dot(wi, ng)
+    usable = (cos_in > 0) & (length > 0) & dr.isfinite(length) & (lift > 0)
+    step = dr.minimum(dr.minimum(lift / cos_in, CREASE_BACKOFF * reach), 0.5 * length)
+    rest = dr.maximum(0.0, 1.0 - step * cos_in / lift)
+    return dr.select(usable, p + step * wi + rest * offset, origin)
 
 
-def spawn_ray(p, ng, d, maxt=dr.inf, p_error=None):
+def spawn_ray(p, ng, d, maxt=dr.inf, p_error=None, back=None):
     """A ray leaving the surface at ``p`` in direction ``d``, bounded by ``maxt``.
 
     p: mi.Point3f; ng: mi.Vector3f geometric normal (either orientation: the origin is offset to
     the side ``d`` leaves to); d: mi.Vector3f unit direction; maxt: mi.Float or float, Mitsuba-space
-    length; p_error: the rounding-error bound of ``p`` (`hit_error`), or None. Returns an
-    mi.Ray3f.
+    length; p_error: the rounding-error bound of ``p`` (`hit_error`), or None; back: the vector
+    from ``p`` to the origin of the ray that hit it (``-ray.d * si.t``: creases, module doc),
+    or None. Returns an mi.Ray3f.
     """
     side = dr.select(dr.dot(d, ng) >= 0, 1.0, -1.0)
-    origin = offset_ray_origin(p, ng * side, p_error)
+    origin = offset_ray_origin(p, ng * side, p_error, back)
     return mi.Ray3f(origin, d, mi.Float(maxt), mi.Float(0.0), dr.zeros(mi.Color0f))
 
 
@@ -150,16 +204,16 @@ def spawn_ray_to(p, ng, target, target_n=None, p_error=None):
                     dr.zeros(mi.Color0f))
 
 
-def spawn_shadow_ray(p, ng, ds, p_error=None):
+def spawn_shadow_ray(p, ng, ds, p_error=None, back=None):
     """The shadow ray of a sampled light direction ``ds`` (mi.DirectionSample3f) from ``p``.
 
     Lights at a finite distance (area, point) get a segment that stops short of the offset
     light sample; lights at infinity (directional, constant: ``ds.dist`` is inf) an
-    unbounded ray along ``ds.d``. p_error: as `spawn_ray`.
+    unbounded ray along ``ds.d``. p_error, back: as `spawn_ray`.
     """
     finite = dr.isfinite(ds.dist)
     side = dr.select(dr.dot(ds.d, ng) >= 0, 1.0, -1.0)
-    origin = offset_ray_origin(p, ng * side, p_error)
+    origin = offset_ray_origin(p, ng * side, p_error, back)
     toward = dr.select(dr.dot(ds.n, p - ds.p) >= 0, 1.0, -1.0)
     target = offset_ray_origin(ds.p, ds.n * toward)
     d = target - origin
