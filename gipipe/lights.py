@@ -99,6 +99,21 @@ class Light:
             return np.pi * self.radiance * self.area
         return None
 
+    def emits(self) -> bool:
+        """Whether the light gives any light: some channel of its radiance, irradiance or
+        intensity above 0 (with its texture, where it has one, somewhere above 0). Renderers
+        leave a light that does not out: intensity 0 is valid, and its answer is the scene
+        without that light (Mitsuba's envmap of an all-zero image has no sampling
+        distribution, and every sample of it was NaN)."""
+        value = next((v for v in (self.radiance, self.irradiance, self.intensity)
+                      if v is not None), None)
+        if value is None or not np.any(np.asarray(value, np.float64) > 0):
+            return False
+        if self.texture is not None:
+            scaled = np.asarray(self.texture, np.float64) * np.asarray(value, np.float64)
+            return bool(np.any(scaled > 0))
+        return True
+
     def describe(self) -> dict:
         """JSON-ready summary (used by ``gipipe info``)."""
         out: dict = {"path": self.path, "type": self.type}

@@ -163,3 +163,65 @@ def test_broken_dome_texture_is_one_line_naming_it(usda, tmp_path, cli):
     code, out, err = cli("info", path)
     assert code == 2 and "Traceback" not in err
     assert len(err.strip().splitlines()) == 1 and "sky.exr" in err and "/World/Sky" in err
+
+
+SUN = """
+def DistantLight "Sun"
+{
+    float inputs:angle = 0
+    float inputs:intensity = 3.14159265
+}
+"""
+
+
+def _render_result(backend: str, path):
+    impl = get_backend(backend)
+    try:
+        impl.check_available()
+    except BackendUnavailable as exc:
+        pytest.skip(str(exc))
+    preset, overrides = FAST.get(backend, ("low", {}))
+    scene = load_stage(path)
+    return impl.render(scene, impl.settings_for(preset, scene, **overrides),
+                       PLAN.restricted(impl.effects))
+
+
+@pytest.mark.parametrize("backend", _radiance_backends())
+def test_zero_intensity_textured_dome_is_the_scene_without_it(backend, tmp_path):
+    """A textured DomeLight of intensity 0 emits nothing: alone, every radiance AOV is 0 and
+    finite; beside a sun (irradiance pi, albedo 0.5), the render equals the sun-only one (the
+    same scene once the dome is left out: Monte Carlo backends' image means within 5 standard
+    errors (from their variance layers, else the pixels' spread) plus 1e-4, the others to
+    1e-6 per pixel). Mitsuba's envmap of an all-zero image filled the
+    reference with NaN (nearly one a pixel), set to 0 in the image."""
+    _write_image(tmp_path / "sky.exr", np.broadcast_to(np.float32(COLOUR), (32, 64, 3)).copy(),
+                 "float")
+    dark = _dome("sky.exr").replace("color3f inputs:color", "float inputs:intensity = 0\n"
+                                    "    color3f inputs:color")
+    plane = quad("Panel", 1.0)
+    alone, with_sun, sun_only = (tmp_path / f"{name}.usda" for name in ("alone", "sun", "only"))
+    alone.write_text(stage_text(plane + dark + SETTINGS))
+    with_sun.write_text(stage_text(plane + dark + SUN + SETTINGS))
+    sun_only.write_text(stage_text(plane + SUN + SETTINGS))
+    result = _render_result(backend, alone)
+    radiance = [name for name in ("direct", "indirect", "emission", "beauty")
+                if name in result.aovs]
+    assert radiance and not any(result.non_finite().get(name, 0) for name in radiance), \
+        result.non_finite()
+    for name in radiance:
+        data = result.aovs[name].data
+        assert np.all(np.isfinite(data)) and np.abs(data).max() == 0.0, name
+    a, b = _render_result(backend, with_sun), _render_result(backend, sun_only)
+    assert not any(a.non_finite().values()), a.non_finite()
+    for name in radiance:
+        x, y = a.aovs[name].data[..., :3], b.aovs[name].data[..., :3]
+        if backend in MONTE_CARLO:
+            n = x.shape[0] * x.shape[1]
+            va, vb = a.aovs[name].variance, b.aovs[name].variance
+            se = (np.sqrt((va[..., :3] + vb[..., :3]).sum(axis=(0, 1))) / n if va is not None
+                  and vb is not None else np.sqrt(2 * x.reshape(-1, 3).var(axis=0) / n))
+            assert np.all(np.abs(x.mean(axis=(0, 1)) - y.mean(axis=(0, 1))) <= 5 * se + 1e-4), name
+        else:
+            np.testing.assert_allclose(x, y, atol=1e-6, err_msg=name)
+    if "direct" in a.aovs:
+        _close(backend, _block(a.aovs["direct"].data, 0.0), ALBEDO, "panel under the sun")

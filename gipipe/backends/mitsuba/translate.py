@@ -31,7 +31,9 @@ What is mapped (docs/reference.md has the full table):
     lights     from the `gipipe.lights.Light` records only: distant -> directional (irradiance),
                point -> point (intensity), sphere -> sphere shape + area, rect -> rectangle +
                area, disk -> disk + area, dome -> constant (envmap with its lat-long texture),
-               emissive mesh -> area on that mesh.
+               emissive mesh -> area on that mesh. A light that emits nothing (`Light.emits`:
+               intensity 0) is left out, with a line in the warnings: its answer is the scene
+               without it.
     camera     `Scene.camera` -> perspective / orthographic sensor with the same window (field
                of view and principal-point offset) and pixel grid, box pixel filter.
 """
@@ -124,14 +126,18 @@ def build_mitsuba_scene(scene, *, with_emitters: bool = True, materials: str = "
     warnings: list[str] = []
     objects: dict[str, object] = {"type": "scene"}
 
-    mesh_lights = {l.mesh_index: l for l in scene.lights if l.type == "mesh"} if with_emitters \
-        else {}
+    dark = [l for l in scene.lights if not l.emits()] if with_emitters else []
+    warnings += [f"{l.path}: emits no light (intensity or radiance 0); left out" for l in dark]
+    mesh_lights = {l.mesh_index: l for l in scene.lights if l.type == "mesh" and l.emits()} \
+        if with_emitters else {}
     groups = _mesh_groups(scene, mesh_lights, centre, scale, materials, warnings, mi)
     for index, (mesh, _) in enumerate(groups):
         objects[f"mesh_{index:05d}"] = mesh
     emitters = []
     if with_emitters:
         for index, light in enumerate(scene.lights):
+            if not light.emits():
+                continue
             if light.type == "mesh":
                 if light.mesh_index is not None:
                     emitters.append(f"area {light.path}")
