@@ -357,6 +357,100 @@ def test_textured_emitter_with_shared_uvs_lights_from_every_face(tmp_path):
         assert abs(error.mean()) <= 3 * np.sqrt((se[near] ** 2).sum()) / near.sum()
 
 
+# st quadrants (s < 0.5 or not, t < 0.5 or not) of the emitting panels' textures.
+PANEL_ALBEDO = {(0, 0): (0.8, 0.2, 0.1), (1, 0): (0.1, 0.7, 0.2), (0, 1): (0.2, 0.3, 0.9),
+                (1, 1): (0.9, 0.8, 0.3)}
+PANEL_GLOW = {(0, 0): 0.05, (1, 0): 0.1, (0, 1): 0.2, (1, 1): 0.4}
+PANEL_CENTRES = (-1.6, 1.6)      # x of the two panels' centres; each is 2.8 x 2.8
+
+
+def quadrant_image(values: dict) -> np.ndarray:
+    """(16, 16, 3) float32: each st quadrant of ``values`` 8 x 8 texels (file row 0 = t 1), so
+    a bilinear lookup within 0.5 / 16 of no quadrant edge reads exactly its value."""
+    pixels = np.empty((16, 16, 3), np.float32)
+    for (qs, qt), value in values.items():
+        rows = slice(8, 16) if qt == 0 else slice(0, 8)
+        pixels[rows, slice(0, 8) if qs == 0 else slice(8, 16)] = value
+    return pixels
+
+
+def emitting_panels_stage(path: Path) -> Path:
+    """One emitting mesh of two 2.8 x 2.8 quads at z = 0 facing the camera and the sun
+    (irradiance pi), both with st = [0, 1]^2 (shared uvs, as Minecraft-style exports have):
+    its diffuseColor and emissiveColor are textures with a colour per st quadrant
+    (PANEL_ALBEDO, PANEL_GLOW), so its direct radiance is the albedo texture itself."""
+    stage = new_stage(path)
+    look, surface = preview_material(stage, "Lava", diffuse=None)
+    write_image(path.parent / "albedo.exr", quadrant_image(PANEL_ALBEDO))
+    write_image(path.parent / "glow.exr", quadrant_image(
+        {q: (v, v, v) for q, v in PANEL_GLOW.items()}))
+    for name, file in (("diffuseColor", "albedo"), ("emissiveColor", "glow")):
+        surface.CreateInput(name, Sdf.ValueTypeNames.Color3f).ConnectToSource(
+            texture_shader(stage, "/World/Looks/Lava", file.title(), f"./{file}.exr"))
+    panels = UsdGeom.Mesh.Define(stage, "/World/Panels")
+    points = []
+    for cx in PANEL_CENTRES:
+        points += [Gf.Vec3f(cx - 1.4, -1.4, 0), Gf.Vec3f(cx + 1.4, -1.4, 0),
+                   Gf.Vec3f(cx + 1.4, 1.4, 0), Gf.Vec3f(cx - 1.4, 1.4, 0)]
+    panels.CreatePointsAttr(points)                        # wound to face +Z
+    panels.CreateFaceVertexCountsAttr([4, 4])
+    panels.CreateFaceVertexIndicesAttr(list(range(8)))
+    panels.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+    st = UsdGeom.PrimvarsAPI(panels).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
+                                                   UsdGeom.Tokens.faceVarying)
+    st.Set([Gf.Vec2f(0, 0), Gf.Vec2f(1, 0), Gf.Vec2f(1, 1), Gf.Vec2f(0, 1)] * 2)
+    bind(panels, look)
+    sun(stage)
+    stage.Save()
+    return path
+
+
+@pytest.mark.parametrize("name", registered_backends(lambda backend: "direct" in backend.effects))
+def test_emitting_mesh_reflects_with_its_own_textures(tmp_path, name):
+    """An emitting mesh whose faces share st reflects the sun with its albedo texture at its
+    own st and emits its emission texture there: per st quadrant of each panel (the pixels
+    whose footprint reads one texel value, 36 x 36 px), direct / (E albedo / pi) is 1 and
+    emission the texture's value, within 2% for the deterministic backends and 5 standard
+    errors (the variance layer; else the pixels' spread) plus 1% for Monte Carlo ones. The
+    reference read the albedo at the uvs of the resampled emission (each triangle its own
+    cell): direct / expected 0.11 to 7.7 per quadrant and channel."""
+    backend = get_backend(name)
+    scene = load_stage(emitting_panels_stage(tmp_path / "panels.usda"), resolution=(36, 36))
+    samples = {"reference": {"spp": 64}}.get(name, SAMPLES.get(name, {}))
+    try:
+        backend.check_available()
+    except BackendUnavailable as exc:
+        pytest.skip(str(exc))
+    scene.effects = EffectPlan(frozenset({"direct", "emission"}), "authored")
+    result = render_scene(scene, name, "default", **samples)
+    centres = -3.6 + 0.2 * (np.arange(36) + 0.5)
+    x, y = np.meshgrid(centres, centres[::-1])          # row 0 = top = +y (camera looks down -Z)
+    for cx in PANEL_CENTRES:
+        s, t = (x - cx + 1.4) / 2.8, (y + 1.4) / 2.8
+        # A pixel is 0.2 / 2.8 = 0.071 of st wide: its footprint stays inside one quadrant's
+        # constant part (texel centres 0.5 / 16 from its edges).
+        inner = lambda v: ((v % 0.5) >= 0.5 / 16 + 0.036) & ((v % 0.5) <= 0.5 - 0.5 / 16 - 0.036)
+        for (qs, qt), albedo in PANEL_ALBEDO.items():
+            region = inner(s) & inner(t) & ((s >= 0.5) == qs) & ((t >= 0.5) == qt) \
+                & (s > 0) & (s < 1) & (t > 0) & (t < 1)
+            for aov, expected in (("direct", np.array(albedo)),
+                                  ("emission", np.full(3, PANEL_GLOW[(qs, qt)]))):
+                values = result.aovs[aov].data[region][:, :3]
+                mean = values.mean(axis=0)
+                if backend.monte_carlo:
+                    variance = result.aovs[aov].variance
+                    se = (np.sqrt(variance[region][:, :3].sum(axis=0)) / len(values)
+                          if variance is not None
+                          else values.std(axis=0, ddof=1) / np.sqrt(len(values)))
+                    tolerance = 5 * se + 0.01 * expected
+                else:
+                    tolerance = 0.02 * expected
+                print(f"{name}: panel x={cx} quadrant {(qs, qt)} {aov}: {region.sum()} px, "
+                      f"{mean.round(4)} expected {expected} (ratio {(mean / expected).round(3)})")
+                assert region.sum() >= 9
+                assert np.all(np.abs(mean - expected) <= tolerance), (cx, (qs, qt), aov)
+
+
 def split_texture_lamps_stage(path: Path, left: float = 4.0, right: float = 0.5) -> Path:
     """The two lamps of `shared_uv_lamps_stage` as one mesh with one-to-one uvs: the lamp at
     x = -1 reads the left half of its emission texture (radiance ``left``), the one at x = +1

@@ -61,7 +61,7 @@ from gipipe.backends.base import (Backend, RenderResult, Settings, ao_radius_set
                                   resolve_ao_radius, setting)
 from gipipe.errors import BackendUnavailable, GipipeError
 
-BAKE_VERSION = 7              # bump when a change alters baked values (invalidates caches);
+BAKE_VERSION = 8              # bump when a change alters baked values (invalidates caches);
                               # 3: the camera-relative Mitsuba frame (translate.py);
                               # 4: xatlas sees each mesh instance in its own frame (atlas.py)
                               # 5: ray offsets bounded by the triangle's vertex rounding, shadow
@@ -70,6 +70,8 @@ BAKE_VERSION = 7              # bump when a change alters baked values (invalida
                               #    textures, instanced atlases (chart layouts shared)
                               # 7: the reference's MIS weight (estimators.mis_weight, ratio
                               #    form): irradiance moves by float rounding (<= 6e-8)
+                              # 8: lights of zero power left out, an emitting mesh's BSDF
+                              #    textures read at its own st (translate.py)
 MAX_BOUNCES = 4
 # Dr.Jit bytes per lane (texel x sample): each kernel is fused (rays, BSDFs and emitters stay in
 # registers), so what is materialised per lane is the sample value and its square before the

@@ -36,8 +36,9 @@ def cache_root(setting: str = "") -> Path | None:
 # shadow rays 1e-3 of their length short of a light, gipipe/backends/mitsuba/rays.py; 5: the
 # power heuristic in its overflow-free form, no NaN from light samples that graze a rect light,
 # and Scene.digest over every record field; 6: the pixel_sampling setting, "centre" for every
-# reference gipipe score renders; "box" renders the same pixels as 5).
-REFERENCE_VERSION = 6
+# reference gipipe score renders; "box" renders the same pixels as 5; 7: lights of zero
+# power left out, an emitting mesh's textures read at its own st, translate.py).
+REFERENCE_VERSION = 7
 
 
 def cache_key(scene, settings, plan) -> str:

@@ -197,7 +197,7 @@ def _mesh_groups(scene, mesh_lights, centre, scale, materials, warnings, mi):
             bsdfs[bkey] = mi.load_dict(_bsdf_dict(scene.materials[material_index], double_sided,
                                                   materials, warnings))
         props["bsdf"] = bsdfs[bkey]
-        radiance, emitter_uv = None, None
+        radiance = None
         if emitter_mesh >= 0:
             light = mesh_lights[emitter_mesh]
             radiance = np.asarray(light.radiance, np.float64)
@@ -205,16 +205,16 @@ def _mesh_groups(scene, mesh_lights, centre, scale, materials, warnings, mi):
             value = _rgb(radiance)
             textured = mat.emission_texture is not None
             if scene.meshes[emitter_mesh].light_radiance is None and textured:
-                emitter_uv = tri.uv.reshape(-1, 3, 2)[faces]
-                texture = mat.emission_texture
-                if not uv_one_to_one(emitter_uv):
+                value = _texture_dict(mat.emission_texture)
+                if not uv_one_to_one(tri.uv.reshape(-1, 3, 2)[faces]):
                     # Mitsuba's area emitter samples a textured radiance in uv and finds the
                     # surface point through the uv parameterisation, which must be one-to-one:
-                    # faces sharing uvs would all be lit from one of them. Each triangle gets its
-                    # own cell of a new texture (the emission resampled), so sampling is by
-                    # radiance times area again, on every face.
-                    texture, emitter_uv = one_to_one_emission(texture, emitter_uv)
-                value = _texture_dict(texture)
+                    # faces sharing uvs would all be lit from one of them. Sampled by area
+                    # instead (`area_sampled`), the emission is read at the mesh's own uvs,
+                    # as its diffuse texture and normal map are.
+                    from gipipe.backends.mitsuba import area_sampled  # noqa: F401 (registers)
+
+                    value = {"type": "gipipe_area_sampled", "texture": value}
                 has_uv = True
             props["emitter"] = mi.load_dict({"type": "area", "radiance": value})
         mesh = mi.Mesh(f"group_{len(out):05d}_{_safe(scene.materials[material_index].path)}",
@@ -225,8 +225,7 @@ def _mesh_groups(scene, mesh_lights, centre, scale, materials, warnings, mi):
         params["vertex_normals"] = mi.Float(np.ascontiguousarray(tri.normals[corners]).ravel())
         params["faces"] = mi.UInt32(np.arange(n_corners, dtype=np.uint32))
         if has_uv:
-            uv = (tri.uv[corners] if emitter_uv is None else emitter_uv.reshape(-1, 2)) \
-                .astype(np.float32)
+            uv = tri.uv[corners].astype(np.float32)
             uv[:, 1] = 1.0 - uv[:, 1]          # USD v = 1 is the top row; Mitsuba's v = 0
             params["vertex_texcoords"] = mi.Float(uv.ravel())
         params.update()
@@ -238,8 +237,6 @@ def _mesh_groups(scene, mesh_lights, centre, scale, materials, warnings, mi):
 
 
 UV_COVERAGE_GRID = 128    # cells per side of the uv grid `uv_one_to_one` tests coverage on
-EMISSION_ATLAS_TEXELS = 2048   # side of the resampled emission texture (`one_to_one_emission`)
-EMISSION_CELL_TEXELS = (4, 64)  # texels per cell side: at least (tiny), at most (no finer gain)
 
 
 def uv_one_to_one(uv: np.ndarray) -> bool:
@@ -266,50 +263,6 @@ def uv_one_to_one(uv: np.ndarray) -> bool:
         inside = (sides[0] > 0) & (sides[1] > 0) & (sides[2] > 0)
         counts[i[inside], j[inside]] += 1
     return bool(counts.max() <= 1)
-
-
-def one_to_one_emission(texture, uv: np.ndarray):
-    """(Texture, (T, 3, 2) uvs): the emission ``texture`` resampled so each triangle has its own
-    uvs. Triangles 2k and 2k + 1 take the two halves of square cell k of a grid over [0, 1]^2;
-    each texel of the new image takes the original texture's value (scale, bias, output and
-    wrap applied; bilinear) at the uv its triangle's barycentric map gives it."""
-    from scipy.ndimage import map_coordinates
-
-    from gipipe.backends.gl.gbuffer import texture_values
-    from gipipe.scene import Texture
-
-    count = len(uv)
-    side = int(math.ceil(math.sqrt((count + 1) // 2)))
-    low, high = EMISSION_CELL_TEXELS
-    cell = int(min(high, max(low, EMISSION_ATLAS_TEXELS // side)))
-    size = side * cell
-    corners = np.array([[[0, 0], [1, 0], [0, 1]], [[1, 1], [0, 1], [1, 0]]], np.float64)
-    k = np.arange(count)
-    origin = np.stack([k // 2 % side, k // 2 // side], axis=1).astype(np.float64)
-    new_uv = (origin[:, None, :] + corners[k % 2]) / side
-    # Texel centres in uv (row 0 = top = v 1), their cell, half and barycentric weights.
-    x, y = np.meshgrid(np.arange(size), np.arange(size))
-    u, v = (x + 0.5) / size, 1.0 - (y + 0.5) / size
-    cu, cv = np.minimum((u * side).astype(int), side - 1), np.minimum((v * side).astype(int),
-                                                                      side - 1)
-    s, t = u * side - cu, v * side - cv
-    upper = s + t > 1.0
-    s, t = np.where(upper, 1.0 - s, s), np.where(upper, 1.0 - t, t)
-    tri = 2 * (cv * side + cu) + upper
-    valid = tri < count
-    tri = np.minimum(tri, count - 1)
-    source = ((1.0 - s - t)[..., None] * uv[tri, 0] + s[..., None] * uv[tri, 1]
-              + t[..., None] * uv[tri, 2])
-    values = texture_values(texture)                 # (h, w, 3), row 0 = v 0
-    h, w = values.shape[:2]
-    rows, cols = source[..., 1] * h - 0.5, source[..., 0] * w - 0.5
-    modes = {"repeat": "grid-wrap", "mirror": "mirror", "clamp": "nearest", "black": "constant"}
-    out = np.zeros((size, size, 3), np.float32)
-    for c in range(3):
-        out[..., c] = map_coordinates(values[..., c], [rows, cols], order=1,
-                                      mode=modes.get(texture.wrap_s, "grid-wrap"))
-    out[~valid] = 0.0
-    return Texture(path=texture.path, image=out, wrap_s="clamp", wrap_t="clamp"), new_uv
 
 
 def _safe(name: str) -> str:
