@@ -676,6 +676,88 @@ def test_cutout_card_matches_the_fully_open_or_closed_case(tmp_path, name, card,
         assert abs(a.mean() - b.mean()) <= 0.004 and close >= 0.99, aov
 
 
+# Partial opacity: opacityThreshold 0, opacity from an RGBA texture's alpha, four columns.
+GRADIENT_ALPHA = (0.0, 1.0 / 3.0, 2.0 / 3.0, 1.0)
+GLASS_ALBEDO, FLOOR_ALBEDO, GLASS_Z, GLASS_HALF = 0.9, 0.5, 0.5, 2.4
+
+
+def glass_stage(path: Path) -> Path:
+    """A floor (albedo 0.5) filling the view under the sun (irradiance pi, straight down) and,
+    0.5 above it, a 4.8 x 4.8 card (albedo 0.9) whose opacity is its RGBA texture's alpha with
+    opacityThreshold 0: four columns along s of alpha GRADIENT_ALPHA, 8 texels each."""
+    stage = new_stage(path)
+    floor_look, _ = preview_material(stage, "Floor", (FLOOR_ALBEDO,) * 3)
+    bind(grid_mesh(stage, "/World/Floor", 1, 1), floor_look)
+    look, surface = preview_material(stage, "Glass", (GLASS_ALBEDO,) * 3)
+    pixels = np.zeros((4, 32, 4), np.float32)
+    pixels[..., :3] = 1.0
+    pixels[..., 3] = np.repeat(np.float32(GRADIENT_ALPHA), 8)
+    write_image(path.parent / "glass.exr", pixels)
+    surface.CreateInput("opacity", Sdf.ValueTypeNames.Float).ConnectToSource(
+        texture_shader(stage, "/World/Looks/Glass", "Alpha", "./glass.exr", "a",
+                       Sdf.ValueTypeNames.Float))
+    bind(grid_mesh(stage, "/World/Glass", 1, 1, half=(GLASS_HALF, GLASS_HALF), z=GLASS_Z), look)
+    sun(stage)
+    stage.Save()
+    return path
+
+
+def glass_columns(x_card: np.ndarray, x_floor: np.ndarray) -> np.ndarray:
+    """Column index (0..3) where both x (the camera ray's crossing of the card, and the floor
+    point below, whose shadow comes from the card straight above) lie in one column's constant
+    part (texel centres 0.5 / 8 of a column from its edges, plus 0.08 for the pixel), else -1."""
+    width = 2 * GLASS_HALF / 4
+    out = np.full(x_card.shape, -1)
+    for k in range(4):
+        low = -GLASS_HALF + k * width + width * 0.5 / 8 + 0.08
+        high = -GLASS_HALF + (k + 1) * width - width * 0.5 / 8 - 0.08
+        inside = (x_card >= low) & (x_card <= high) & (x_floor >= low) & (x_floor <= high)
+        out[inside] = k
+    return out
+
+
+@pytest.mark.parametrize("name", registered_backends(lambda backend: "direct" in backend.effects))
+def test_partial_opacity_lets_light_and_view_through(tmp_path, name):
+    """A card of partial opacity alpha (per column) seen from above over its own shadow: a
+    pixel is alpha of the card's radiance (0.9) plus 1 - alpha of the floor's, which the card
+    lets 1 - alpha of the sun through to: alpha 0.9 + (1 - alpha)^2 0.5 per column (0.5, 0.522,
+    0.656, 0.9), pooled over each column's pixels (48 x 48): Monte Carlo backends within 5
+    standard errors (the variance layer; else the pixels' spread) plus 1%, the others (an
+    ordered dither) within 3%. Rendered opaque, as before, every column read 0.9."""
+    backend = get_backend(name)
+    try:
+        backend.check_available()
+    except BackendUnavailable as exc:
+        pytest.skip(str(exc))
+    scene = load_stage(glass_stage(tmp_path / "glass.usda"), resolution=(48, 48))
+    glass = scene.materials[scene.meshes[-1].material]
+    assert glass.partially_transparent and not glass.cutout
+    samples = {"reference": {"spp": 64}}.get(name, SAMPLES.get(name, {}))
+    scene.effects = EffectPlan(frozenset({"direct"}), "authored")
+    result = render_scene(scene, name, "default", **samples)
+    direct = result.aovs["direct"].data[..., 0]
+    centres = -3.6 + 0.15 * (np.arange(48) + 0.5)
+    x, y = np.meshgrid(centres, centres[::-1])          # floor point seen past everything
+    x_card, y_card = x * (10 - GLASS_Z) / 10, y * (10 - GLASS_Z) / 10
+    column = glass_columns(x_card, x)
+    column[(np.abs(y_card) > GLASS_HALF - 0.1) | (np.abs(y) > GLASS_HALF - 0.1)] = -1
+    for k, alpha in enumerate(GRADIENT_ALPHA):
+        region = column == k
+        expected = alpha * GLASS_ALBEDO + (1 - alpha) ** 2 * FLOOR_ALBEDO
+        values = direct[region]
+        if backend.monte_carlo:
+            variance = result.aovs["direct"].variance
+            se = (np.sqrt(variance[..., 0][region].sum()) / region.sum() if variance is not None
+                  else values.std(ddof=1) / np.sqrt(region.sum()))
+            tolerance = 5 * se + 0.01 * expected
+        else:
+            tolerance = 0.03 * expected
+        print(f"{name}: column {k} (alpha {alpha:.3f}): {region.sum()} px, direct "
+              f"{values.mean():.4f}, expected {expected:.4f}")
+        assert region.sum() >= 20
+        assert abs(values.mean() - expected) <= tolerance, k
+
+
 # --------------------------------------------------------------------------------------------
 # Normal maps (UsdPreviewSurface normal, tangent space, scale and bias)
 # --------------------------------------------------------------------------------------------

@@ -91,9 +91,23 @@ class Material:
         return self.opacity_threshold > 0 and (self.opacity_texture is not None
                                                or self.opacity < self.opacity_threshold)
 
-    def cutout_mask(self) -> np.ndarray | None:
-        """(h, w) float32 1 where the opacity texture passes the threshold, else 0; row 0 =
-        top of the file (as `Texture.image`); None without an opacity texture."""
+    @property
+    def partially_transparent(self) -> bool:
+        """opacityThreshold 0 and an opacity below 1 somewhere (a constant, or a texture, often
+        an RGBA texture's alpha): UsdPreviewSurface's partial transparency. Rendered as
+        presence (stochastic transparency): a ray meeting the surface stops there with
+        probability ``opacity`` and passes on otherwise, whatever it is (camera, AO, shadow,
+        bounce), so the expected result is the opacity-weighted blend; docs/reference.md."""
+        if self.opacity_threshold > 0:
+            return False
+        if self.opacity_texture is None:
+            return self.opacity < 1.0
+        return bool(np.any(self.opacity_image() < 1.0))
+
+    def opacity_image(self) -> np.ndarray | None:
+        """(h, w) float32 opacity of the opacity texture (its connected channel, scale and bias
+        applied), clipped to [0, 1]; row 0 = top of the file (as `Texture.image`); None without
+        an opacity texture. A texture without the alpha it is read through reads 1."""
         tex = self.opacity_texture
         if tex is None:
             return None
@@ -106,6 +120,14 @@ class Material:
         else:
             value = img[..., channel]
         value = value * tex.scale[min(channel, 3)] + tex.bias[min(channel, 3)]
+        return np.clip(value, 0.0, 1.0).astype(np.float32)
+
+    def cutout_mask(self) -> np.ndarray | None:
+        """(h, w) float32 1 where the opacity texture passes the threshold, else 0; row 0 =
+        top of the file (as `Texture.image`); None without an opacity texture."""
+        value = self.opacity_image()
+        if value is None:
+            return None
         return (value >= self.opacity_threshold).astype(np.float32)
 
     @property

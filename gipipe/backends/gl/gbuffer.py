@@ -98,8 +98,9 @@ class MeshDraw:
     emission_texture: object = None
     normal_texture: object = None       # tangent-space normal map, as albedo_texture
     light: str | None = None            # a light shape (`gipipe.lightshapes`): the light's path
-    # An opacity cutout: (moderngl.Texture of the thresholded mask or None for a surface cut
-    # out everywhere, (wrap_s, wrap_t)); None for an opaque material.
+    # An opacity cutout or partial opacity: (moderngl.Texture of the thresholded mask or of the
+    # opacity, or None for a constant opacity, (wrap_s, wrap_t), that constant: 0 for a
+    # surface cut out everywhere); None for an opaque material.
     cutout: object = None
 
 
@@ -261,23 +262,28 @@ def _upload_texture(ctx, texture, cache: dict, unit: bool = False):
 
 
 def _upload_cutout(ctx, material, cache: dict):
-    """(mask texture or None, wrap) of a cut-out material (`Material.cutout_mask`: 1 where the
-    surface is present), nearest-filtered as the reference's mask BSDF; None when opaque."""
+    """(opacity texture or None, wrap, constant opacity) of a cut-out material
+    (`Material.cutout_mask`: 1 where the surface is present, nearest-filtered as the
+    reference's mask BSDF) or a partially transparent one (`Material.opacity_image`, linear as
+    the reference's presence BSDF); None when opaque."""
     import moderngl
 
-    if not material.cutout:
+    partial = material.partially_transparent
+    if not (material.cutout or partial):
         return None
     key = ("cutout", id(material))
     if key not in cache:
-        mask = material.cutout_mask()
-        if mask is None:
-            cache[key] = (None, (0, 0))
+        image = material.opacity_image() if partial else material.cutout_mask()
+        if image is None:
+            cache[key] = (None, (0, 0), float(np.clip(material.opacity, 0, 1)) if partial else 0.0)
         else:
-            rows = np.ascontiguousarray(mask[::-1], np.float32)      # row 0 = v 0 in GL
+            rows = np.ascontiguousarray(image[::-1], np.float32)     # row 0 = v 0 in GL
             texture = ctx.texture((rows.shape[1], rows.shape[0]), 1, rows.tobytes(), dtype="f4")
-            texture.filter = (moderngl.NEAREST, moderngl.NEAREST)
+            filtering = moderngl.LINEAR if partial else moderngl.NEAREST
+            texture.filter = (filtering, filtering)
             tex = material.opacity_texture
-            cache[key] = (texture, (_WRAP_MODES.get(tex.wrap_s, 0), _WRAP_MODES.get(tex.wrap_t, 0)))
+            cache[key] = (texture, (_WRAP_MODES.get(tex.wrap_s, 0), _WRAP_MODES.get(tex.wrap_t, 0)),
+                          1.0)
     return cache[key]
 
 
@@ -289,7 +295,9 @@ def cutout_samplers(program, draw: MeshDraw) -> dict:
     if cutout is None:
         return {}
     _set_if(program, "u_has_cutout_texture", int(cutout[0] is not None))
+    _set_if(program, "u_cutout_seed", int(draw.mesh) & 7)
     if cutout[0] is None:
+        _set_if(program, "u_cutout_opacity", cutout[2])
         return {}
     _set_if(program, "u_cutout_wrap", cutout[1])
     return {"u_cutout_texture": cutout[0]}

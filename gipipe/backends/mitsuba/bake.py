@@ -535,6 +535,7 @@ class _TexelBaker:
         import drjit as dr
         import mitsuba as mi
 
+        from gipipe.backends.mitsuba.cutouts import presence_seed
         from gipipe.backends.mitsuba.estimators import ao_sample
 
         radius = self.ao_radius
@@ -546,7 +547,8 @@ class _TexelBaker:
         p, ng, ns, p_error = self._gather((p, ng, ns, p_error), texel)
         u = mi.Point2f(rng.next_float32(), rng.next_float32())
         escaped = ao_sample(ts.mi_scene, p, ng, ns, u,
-                            dr.opaque(mi.Float, ts.length_to_mitsuba(radius)), p_error)
+                            dr.opaque(mi.Float, ts.length_to_mitsuba(radius)), p_error,
+                            seed=presence_seed(ts.mi_scene, rng.next_float32))
         return self._reduce(mi.Float(escaped), samples, n_texels)
 
     def _ao_back_kernel(self, ts, sl, samples):
@@ -555,9 +557,10 @@ class _TexelBaker:
     # -- direct irradiance: next-event estimation + cosine sampling, MIS-weighted -------------
     # Veach's power heuristic (`estimators.mis_weight`, shared with the reference): emitter
     # sampling alone has unbounded variance where a surface meets an emitter at an edge.
-    def _nee(self, ts, it, ng, rng, active, p_error):
+    def _nee(self, ts, it, ng, rng, active, p_error, seed=None):
         """Emitter sample at ``it``: (DirectionSample3f, Le / pdf_light, 0 where occluded);
-        p_error: the rounding-error bound of ``it.p`` (`rays.spawn_ray`)."""
+        p_error: the rounding-error bound of ``it.p`` (`rays.spawn_ray`); seed:
+        `cutouts.presence_seed`."""
         import drjit as dr
         import mitsuba as mi
 
@@ -571,7 +574,7 @@ class _TexelBaker:
         # A point sampled in the receiver's own plane has pdf -> inf: weight 0, never NaN.
         finite = dr.isfinite(weight[0]) & dr.isfinite(weight[1]) & dr.isfinite(weight[2])
         visible = active & (ds.pdf > 0) & finite
-        visible &= ~ray_test_opaque(ts.mi_scene, shadow, visible)
+        visible &= ~ray_test_opaque(ts.mi_scene, shadow, visible, seed)
         return ds, dr.select(visible, weight, 0.0)
 
     @staticmethod
@@ -611,7 +614,7 @@ class _TexelBaker:
         import drjit as dr
         import mitsuba as mi
 
-        from gipipe.backends.mitsuba.cutouts import intersect_opaque
+        from gipipe.backends.mitsuba.cutouts import intersect_opaque, presence_seed
         from gipipe.backends.mitsuba.estimators import mis_weight
         from gipipe.backends.mitsuba.rays import spawn_ray
 
@@ -621,7 +624,8 @@ class _TexelBaker:
         p, ng, ns, p_error = self._gather((p, ng, ns, p_error), texel)
         it = self._interaction(p, ns, n_texels * samples)
         on = mi.Bool(True)
-        ds, weight = self._nee(ts, it, ng, rng, on, p_error)
+        seed = presence_seed(ts.mi_scene, rng.next_float32)
+        ds, weight = self._nee(ts, it, ng, rng, on, p_error, seed)
         # An emitter sample without a finite direction (its light point at the texel itself, as
         # on an emitter's own surface) has weight 0 from _nee, but 0 times its NaN cosine is
         # NaN. Seen on McUsd, intermittently: one texel in 22,935, and the bake refused the
@@ -636,7 +640,7 @@ class _TexelBaker:
         u = mi.Point2f(rng.next_float32(), rng.next_float32())
         local = mi.warp.square_to_cosine_hemisphere(u)
         ray = spawn_ray(p, ng, mi.Frame3f(ns).to_world(local), p_error=p_error)
-        si = intersect_opaque(ts.mi_scene, ray)
+        si = intersect_opaque(ts.mi_scene, ray, seed=seed)
         # Le cos / (cos / pi) = pi Le for a cosine-sampled direction.
         from_bsdf = math.pi * self._emitted(ts, si, it, local.z / math.pi, local.z > 0)
         irradiance = mi.Color3f(from_light + from_bsdf)
@@ -651,7 +655,7 @@ class _TexelBaker:
         import drjit as dr
         import mitsuba as mi
 
-        from gipipe.backends.mitsuba.cutouts import intersect_opaque
+        from gipipe.backends.mitsuba.cutouts import intersect_opaque, presence_seed
         from gipipe.backends.mitsuba.estimators import mis_weight
         from gipipe.backends.mitsuba.rays import hit_error, spawn_ray
 
@@ -668,7 +672,8 @@ class _TexelBaker:
         u = mi.Point2f(rng.next_float32(), rng.next_float32())
         ray = spawn_ray(p, ng, mi.Frame3f(ns).to_world(mi.warp.square_to_cosine_hemisphere(u)),
                         p_error=p_error)
-        si = intersect_opaque(ts.mi_scene, ray)
+        seed = presence_seed(ts.mi_scene, rng.next_float32)
+        si = intersect_opaque(ts.mi_scene, ray, seed=seed)
         throughput = mi.Color3f(math.pi)
         active = si.is_valid()
         ctx = mi.BSDFContext()
@@ -677,7 +682,7 @@ class _TexelBaker:
             ng_y = dr.select(dr.dot(si.n, -ray.d) < 0, -si.n, si.n)
             error_y = hit_error(si, active)
             # Next-event estimation at the vertex, MIS-weighted against BSDF sampling.
-            ds, le_weight = self._nee(ts, si, ng_y, rng, active, error_y)
+            ds, le_weight = self._nee(ts, si, ng_y, rng, active, error_y, seed)
             wo = si.to_local(ds.d)
             f, pdf_bsdf = bsdf.eval_pdf(ctx, si, wo, active)
             mis = dr.select(ds.delta, 1.0, mis_weight(ds.pdf, pdf_bsdf))
@@ -688,7 +693,7 @@ class _TexelBaker:
                                           active)
             ray = spawn_ray(si.p, ng_y, si.to_world(bs.wo), p_error=error_y)
             prev = si
-            si = intersect_opaque(ts.mi_scene, ray, active)
+            si = intersect_opaque(ts.mi_scene, ray, active, seed)
             throughput *= bsdf_weight
             delta = mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
             hit_light = self._emitted(ts, si, prev, bs.pdf, active & (bs.pdf > 0), delta)

@@ -16,7 +16,7 @@ from gipipe.backends.mitsuba.cutouts import ray_test_opaque
 from gipipe.backends.mitsuba.rays import spawn_ray
 
 
-def ao_sample(scene, p, ng, ns, u, radius, p_error, active=True):
+def ao_sample(scene, p, ng, ns, u, radius, p_error, active=True, seed=None):
     """One AO sample per lane: 1.0 where a cosine-distributed ray around the shading normal
     ``ns``, of length ``radius``, escapes, 0.0 where it hits something (cut-outs let through).
 
@@ -24,10 +24,11 @@ def ao_sample(scene, p, ng, ns, u, radius, p_error, active=True):
     itself, so fully visible is exactly one. p, ng: the surface point and its geometric normal
     (on the side the ray leaves from); u: (Point2f) uniform sample; radius: Mitsuba-space
     length; p_error: the rounding-error bound of ``p`` (`rays.spawn_ray`); active: lanes to
-    trace (the others read 1).
+    trace (the others read 1); seed: `cutouts.presence_seed` (a partially opaque surface stops
+    the ray with probability its opacity, so AO is the expected escape).
     """
     d = mi.Frame3f(ns).to_world(mi.warp.square_to_cosine_hemisphere(u))
-    occluded = ray_test_opaque(scene, spawn_ray(p, ng, d, radius, p_error), active)
+    occluded = ray_test_opaque(scene, spawn_ray(p, ng, d, radius, p_error), active, seed)
     return dr.select(occluded, 0.0, 1.0)
 
 

@@ -29,7 +29,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from gipipe.backends.mitsuba.cutouts import intersect_opaque, ray_test_opaque
+from gipipe.backends.mitsuba.cutouts import intersect_opaque, presence_seed, ray_test_opaque
 from gipipe.backends.mitsuba.estimators import ao_sample, mis_weight
 from gipipe.backends.mitsuba.rays import hit_error, spawn_ray, spawn_shadow_ray
 
@@ -57,12 +57,13 @@ class AOIntegrator(mi.SamplingIntegrator):
 
     def sample(self, scene, sampler, ray, medium=None, active=True):
         ray = mi.Ray3f(ray)
-        si = intersect_opaque(scene, ray, mi.Bool(active), ray_flags=mi.RayFlags.All,
+        seed = presence_seed(scene, sampler.next_1d)
+        si = intersect_opaque(scene, ray, mi.Bool(active), seed, ray_flags=mi.RayFlags.All,
                               coherent=True)
         hit = mi.Bool(active) & si.is_valid()
         ng, ns = _facing(si, ray)
         ao = dr.select(hit, ao_sample(scene, si.p, ng, ns, sampler.next_2d(), self.radius,
-                                      hit_error(si, hit), hit), 1.0)
+                                      hit_error(si, hit), hit, seed), 1.0)
         return mi.Spectrum(ao), mi.Bool(True), [mi.Float(ao)]
 
     def to_string(self):
@@ -100,9 +101,10 @@ class PathIntegrator(mi.SamplingIntegrator):
         prev_bsdf_delta = mi.Bool(True)
         max_depth = self.max_depth
         rr_depth = self.rr_depth
+        seed = presence_seed(scene, sampler.next_1d)   # None without partial opacity
 
         while dr.hint(active, max_iterations=-1, label="gipipe_path"):
-            si = intersect_opaque(scene, ray, active, ray_flags=mi.RayFlags.All,
+            si = intersect_opaque(scene, ray, active, seed, ray_flags=mi.RayFlags.All,
                                   coherent=(depth == 0))
 
             # ---- a light hit by the previous BSDF sample (or seen directly), MIS-weighted ----
@@ -124,7 +126,8 @@ class PathIntegrator(mi.SamplingIntegrator):
             active_em = active_next & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
             ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(), False, active_em)
             active_em &= ds.pdf != 0
-            active_em &= ~ray_test_opaque(scene, spawn_shadow_ray(si.p, ng, ds, p_error), active_em)
+            active_em &= ~ray_test_opaque(scene, spawn_shadow_ray(si.p, ng, ds, p_error), active_em,
+                                          seed)
             wo = si.to_local(ds.d)
 
             sample_1 = sampler.next_1d()

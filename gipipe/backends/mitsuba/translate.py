@@ -311,9 +311,6 @@ def _bsdf_dict(mat, double_sided: bool, materials: str, warnings: list[str]) -> 
                 "metallic": float(np.clip(mat.metallic, 0.0, 1.0))}
     else:
         bsdf = {"type": "diffuse", "reflectance": base}
-    if mat.opacity < 1.0 and not mat.cutout:
-        warnings.append(f"{mat.path}: opacity {mat.opacity:g} ignored (rendered opaque; only "
-                        "cutouts, opacityThreshold > 0, are read)")
     if mat.normal_texture is not None:
         # Mitsuba's normalmap decodes 2 x - 1 from the texture: store (value + 1) / 2 of the
         # USD value (image * scale + bias). Its frame: (dp/du made orthogonal to n, n x that, n).
@@ -327,6 +324,16 @@ def _bsdf_dict(mat, double_sided: bool, materials: str, warnings: list[str]) -> 
             "raw": True, "filter_type": "nearest",
             "wrap_mode": _WRAP.get(mat.opacity_texture.wrap_s, "repeat")}
         bsdf = {"type": "mask", "opacity": opacity, "bsdf": bsdf}
+    elif mat.partially_transparent:   # presence: rays stop with probability opacity
+        from gipipe.backends.mitsuba import presence  # noqa: F401 (registers the plugin)
+
+        image = mat.opacity_image()
+        opacity = {"type": "uniform", "value": float(np.clip(mat.opacity, 0.0, 1.0))} \
+            if image is None else {
+            "type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(image[..., None])),
+            "raw": True, "filter_type": "bilinear",
+            "wrap_mode": _WRAP.get(mat.opacity_texture.wrap_s, "repeat")}
+        bsdf = {"type": "gipipe_presence", "opacity": opacity, "bsdf": bsdf}
     return bsdf
 
 
