@@ -343,7 +343,12 @@ def write_doc(path: Path, assets: list[dict], components: list[dict], meta: dict
         lines.append(f"| `{c['name']}` | {c['why']} | {c['info_code']} | {len(c['warnings'])} |")
     lines += ["", "## What is not read, per asset", "",
               "`gipipe info`'s warnings on each stage (the asset as it is, before configure); "
-              "each names a feature gipipe does not read and the prim it is on.", ""]
+              "each names a feature gipipe does not read and the prim it is on.", "",
+              "Partial opacity (`opacityThreshold` 0 with `opacity` below 1, from a constant "
+              "or a texture's alpha, as McUsd's stained glass) is rendered, so it is not named "
+              "here: stochastic transparency in the reference and the bake (a ray stops with "
+              "probability opacity), an 8 x 8 ordered dither in the GL backends' cutout path "
+              "(docs/reference.md, docs/realtime.md).", ""]
     for a in assets + components:
         lines.append(f"### `{a['name']}`")
         lines.append("")

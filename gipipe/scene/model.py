@@ -85,9 +85,9 @@ class Material:
     @property
     def cutout(self) -> bool:
         """UsdPreviewSurface's opacityThreshold > 0: the surface is present where opacity >=
-        the threshold and absent (rays and pixels pass through) elsewhere; no partial
-        transparency. Every backend honours it (discard in GL, a mask BSDF and pass-through
-        ray casts in Mitsuba)."""
+        the threshold and absent (rays and pixels pass through) elsewhere; threshold 0 is
+        partial transparency instead (`partially_transparent`). Every backend honours it
+        (discard in GL, a mask BSDF and pass-through ray casts in Mitsuba)."""
         return self.opacity_threshold > 0 and (self.opacity_texture is not None
                                                or self.opacity < self.opacity_threshold)
 

@@ -222,13 +222,17 @@ def _light_shapes_key(scene) -> str:
 
 
 def _cutouts_key(scene) -> str:
-    """Which surfaces are cut out where (opacityThreshold): rays pass through them, so every
-    channel that casts rays depends on it."""
+    """Which surfaces are cut out where (opacityThreshold), and how opaque partially opaque
+    ones are: rays pass through them, so every channel that casts rays depends on it."""
     parts: list = []
     for index, mat in enumerate(scene.materials):
         if mat.cutout:
             mask = mat.cutout_mask()
             parts += [index, mask if mask is not None else "cut everywhere",
+                      mat.opacity_texture.wrap_s if mat.opacity_texture else ""]
+        elif mat.partially_transparent:
+            image = mat.opacity_image()
+            parts += [index, "partial", image if image is not None else mat.opacity,
                       mat.opacity_texture.wrap_s if mat.opacity_texture else ""]
     if not parts:
         return ""                     # keys of scenes without cutouts stay as they were
