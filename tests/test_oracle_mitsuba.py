@@ -11,6 +11,11 @@ two-sided z-test, Sidak-corrected to alpha 0.01 over the image, at least 99.75% 
 consistent (`gipipe.metrics.mitsuba_gate`, each image with its own variance), and the image
 mean within 3 standard errors.
 
+A stage authored here with partial opacity (opacity from an RGBA texture's alpha,
+opacityThreshold 0) is read the same way, its material as Mitsuba's ``mask`` BSDF around the
+diffuse one (the alpha as Mitsuba's Bitmap reads the file), and rendered with ``volpath``
+instead, whose shadow rays pass null surfaces weighted by their transmission.
+
 ``make test`` runs the first examples (small images); ``GIPIPE_ORACLE_EXAMPLES=N`` runs N of
 `EXAMPLES` (more stages, larger images, other seeds): ``make oracles``.
 """
@@ -81,6 +86,36 @@ def _surface_inputs(prim) -> tuple[tuple, tuple]:
     return diffuse, emission
 
 
+def _opacity_texture(prim):
+    """(the UsdUVTexture's resolved file path, its output channel) feeding the bound
+    UsdPreviewSurface's ``opacity``, which must be partial (opacityThreshold 0); None when
+    opacity is not connected (a constant opacity below 1 is not read here)."""
+    material, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()
+    if not material:
+        return None
+    shader = material.ComputeSurfaceSource()[0]
+    opacity = shader.GetInput("opacity")
+    if not opacity or not opacity.HasConnectedSource():
+        assert not opacity or opacity.Get() in (None, 1.0), "the oracle reads opacity textures only"
+        return None
+    threshold = shader.GetInput("opacityThreshold")
+    assert not threshold or not threshold.Get(), "the oracle reads partial opacity only"
+    sources, _ = opacity.GetConnectedSources()
+    texture = UsdShade.Shader(sources[0].source.GetPrim())
+    assert texture.GetIdAttr().Get() == "UsdUVTexture"
+    return texture.GetInput("file").Get().resolvedPath, sources[0].sourceName
+
+
+def _opacity_dict(file: str, output: str) -> dict:
+    """The channel ``output`` of ``file``, as Mitsuba's own Bitmap reads it, as a bitmap
+    texture (bilinear, repeat: UsdUVTexture's defaults)."""
+    bitmap = mi.Bitmap(file)
+    names = [bitmap.struct_()[k].name for k in range(bitmap.channel_count())]
+    channel = np.array(bitmap, np.float32)[..., names.index(output.upper())]
+    return {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(channel[..., None])),
+            "raw": True, "filter_type": "bilinear"}
+
+
 def _mesh_dict(prim, time, to_worlds=None) -> dict:
     """One mi.Mesh of ``prim`` placed by each (4, 4) column-vector matrix of ``to_worlds``
     (default: its own local-to-world transform)."""
@@ -120,17 +155,29 @@ def _mesh_dict(prim, time, to_worlds=None) -> dict:
     bsdf = {"type": "diffuse", "reflectance": _rgb(diffuse)}
     if mesh.GetDoubleSidedAttr().Get(time):
         bsdf = {"type": "twosided", "bsdf": bsdf}
+    # Partial opacity: Mitsuba's mask BSDF, whose null component its path tracer follows.
+    opacity = _opacity_texture(prim)
+    uv = None
+    if opacity is not None:
+        bsdf = {"type": "mask", "opacity": _opacity_dict(*opacity), "bsdf": bsdf}
+        st = UsdGeom.PrimvarsAPI(prim).GetPrimvar("st")
+        assert st.GetInterpolation() == UsdGeom.Tokens.vertex, "the oracle reads vertex st"
+        uv = np.array(st.Get(time), np.float64)
+        uv = np.concatenate([uv] * len(to_worlds))
+        uv[:, 1] = 1.0 - uv[:, 1]        # Mitsuba's v = 0 is a texture's top row, USD's bottom
     props = mi.Properties()
     props["bsdf"] = mi.load_dict(bsdf)
     if any(e > 0 for e in emission):
         props["emitter"] = mi.load_dict({"type": "area", "radiance": _rgb(emission)})
     out = mi.Mesh(str(prim.GetPath()), len(points), len(triangles), props,
-                  has_vertex_normals=normals is not None)
+                  has_vertex_normals=normals is not None, has_vertex_texcoords=uv is not None)
     params = mi.traverse(out)
     params["vertex_positions"] = mi.Float(points.astype(np.float32).ravel())
     params["faces"] = mi.UInt32(triangles.ravel())
     if normals is not None:
         params["vertex_normals"] = mi.Float(normals.astype(np.float32).ravel())
+    if uv is not None:
+        params["vertex_texcoords"] = mi.Float(uv.astype(np.float32).ravel())
     params.update()
     return out
 
@@ -238,13 +285,17 @@ def _instanced_meshes(prim, time) -> list:
     return out
 
 
-def native_scene(path: Path, width: int, max_depth: int) -> tuple[dict, int, int]:
-    """``path`` as a Mitsuba scene dict (see the module doc), and its (width, height)."""
+def native_scene(path: Path, width: int, max_depth: int,
+                 integrator: str = "path") -> tuple[dict, int, int]:
+    """``path`` as a Mitsuba scene dict (see the module doc), and its (width, height);
+    integrator: Mitsuba's ``path``, or ``volpath`` where shadow rays must pass through
+    partially opaque surfaces (``path``'s visibility test stops at any surface)."""
     stage = Usd.Stage.Open(str(path))
     time = Usd.TimeCode.Default()
     scene = {"type": "scene",
              "integrator": {"type": "moment",
-                            "nested": {"type": "path", "max_depth": max_depth, "rr_depth": 5}}}
+                            "nested": {"type": integrator, "max_depth": max_depth,
+                                       "rr_depth": 5}}}
     it = iter(Usd.PrimRange(stage.GetPseudoRoot()))
     for prim in it:
         if prim.IsPseudoRoot():
@@ -275,13 +326,98 @@ def native_scene(path: Path, width: int, max_depth: int) -> tuple[dict, int, int
                          ids=[f"{s}-{w}px-seed{k}" for s, w, k in EXAMPLES[:COUNT]])
 def test_reference_beauty_matches_mitsuba_reading_the_stage_itself(stage_name, width, seed,
                                                                   tmp_path, monkeypatch):
+    monkeypatch.setenv("GIPIPE_CACHE", str(tmp_path / "cache"))
+    check_against_native(STAGES / f"{stage_name}.usda", stage_name, width, seed, tmp_path)
+
+
+def partial_glass_stage(path: Path) -> Path:
+    """A floor (albedo 0.5) under a tilted sun and a dim dome, and 0.6 above it a 3 x 3 card
+    (albedo 0.8) whose opacity is its RGBA texture's alpha with opacityThreshold 0: alpha
+    rises along s from 0.1 to 1 (four texels, bilinear), so the camera (z = 6) sees the card
+    over its own partly lit shadow."""
+    import OpenImageIO as oiio
+    from pxr import Sdf
+
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    stage.SetDefaultPrim(UsdGeom.Xform.Define(stage, "/World").GetPrim())
+    camera = UsdGeom.Camera.Define(stage, "/World/Camera")
+    camera.CreateFocalLengthAttr(30.0)
+    camera.CreateHorizontalApertureAttr(36.0)
+    camera.CreateVerticalApertureAttr(36.0)
+    camera.CreateClippingRangeAttr(Gf.Vec2f(0.1, 100.0))
+    camera.AddTranslateOp().Set(Gf.Vec3d(0, 0, 6))
+    settings = UsdRender.Settings.Define(stage, "/World/Render/Settings")
+    settings.CreateCameraRel().SetTargets([camera.GetPath()])
+    settings.CreateResolutionAttr(Gf.Vec2i(24, 24))
+    stage.SetMetadata("renderSettingsPrimPath", "/World/Render/Settings")
+    pixels = np.ones((2, 4, 4), np.float32)
+    pixels[..., 3] = (0.1, 0.4, 0.7, 1.0)
+    out = oiio.ImageOutput.create(str(path.parent / "glass.exr"))
+    spec = oiio.ImageSpec(4, 2, 4, "float")
+    assert out.open(str(path.parent / "glass.exr"), spec) and out.write_image(pixels)
+    out.close()
+    for name, half, z, albedo in (("Floor", 3.0, 0.0, 0.5), ("Glass", 1.5, 0.6, 0.8)):
+        material = UsdShade.Material.Define(stage, f"/World/Looks/{name}")
+        shader = UsdShade.Shader.Define(stage, f"/World/Looks/{name}/Surface")
+        shader.CreateIdAttr("UsdPreviewSurface")
+        shader.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(albedo))
+        shader.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(1.0)
+        material.CreateSurfaceOutput().ConnectToSource(shader.ConnectableAPI(), "surface")
+        mesh = UsdGeom.Mesh.Define(stage, f"/World/{name}")
+        mesh.CreatePointsAttr([Gf.Vec3f(-half, -half, z), Gf.Vec3f(half, -half, z),
+                               Gf.Vec3f(half, half, z), Gf.Vec3f(-half, half, z)])
+        mesh.CreateFaceVertexCountsAttr([4])
+        mesh.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
+        mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+        UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(material)
+        if name != "Glass":
+            continue
+        UsdGeom.PrimvarsAPI(mesh).CreatePrimvar(
+            "st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.vertex).Set(
+            [Gf.Vec2f(0, 0), Gf.Vec2f(1, 0), Gf.Vec2f(1, 1), Gf.Vec2f(0, 1)])
+        reader = UsdShade.Shader.Define(stage, f"/World/Looks/{name}/St")
+        reader.CreateIdAttr("UsdPrimvarReader_float2")
+        reader.CreateInput("varname", Sdf.ValueTypeNames.String).Set("st")
+        texture = UsdShade.Shader.Define(stage, f"/World/Looks/{name}/Alpha")
+        texture.CreateIdAttr("UsdUVTexture")
+        texture.CreateInput("file", Sdf.ValueTypeNames.Asset).Set("./glass.exr")
+        texture.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(
+            reader.CreateOutput("result", Sdf.ValueTypeNames.Float2))
+        shader.CreateInput("opacity", Sdf.ValueTypeNames.Float).ConnectToSource(
+            texture.CreateOutput("a", Sdf.ValueTypeNames.Float))
+    sun = UsdLux.DistantLight.Define(stage, "/World/Sun")
+    sun.CreateAngleAttr(0.0)
+    sun.CreateIntensityAttr(3.0)
+    sun.AddRotateYOp().Set(25.0)
+    dome = UsdLux.DomeLight.Define(stage, "/World/Sky")
+    dome.CreateIntensityAttr(0.3)
+    stage.Save()
+    return path
+
+
+@pytest.mark.parametrize("width, seed", [(24, 21)])
+def test_reference_partial_opacity_matches_mitsuba_mask(width, seed, tmp_path, monkeypatch):
+    """Partial opacity (a texture's alpha, opacityThreshold 0) in gipipe's reference, whose
+    rays stop with probability opacity, against Mitsuba's own ``mask`` BSDF rendered by its
+    ``volpath`` (shadow rays through null surfaces, weighted by their transmission). Drawn
+    opaque, as before, 87.5% of pixel channels were consistent and the image mean 0.05 off
+    (3 SE: 0.004)."""
+    monkeypatch.setenv("GIPIPE_CACHE", str(tmp_path / "cache"))
+    check_against_native(partial_glass_stage(tmp_path / "glass.usda"), "partial_glass", width,
+                         seed, tmp_path, integrator="volpath")
+
+
+def check_against_native(path: Path, stage_name: str, width: int, seed: int, tmp_path,
+                         integrator: str = "path") -> None:
+    """gipipe's reference beauty of ``path`` against the native render (module doc) by
+    Mitsuba's ``integrator``."""
     from gipipe.backends.mitsuba.translate import set_variant
 
-    monkeypatch.setenv("GIPIPE_CACHE", str(tmp_path / "cache"))
     set_variant("llvm_ad_rgb")
-    path = STAGES / f"{stage_name}.usda"
     bounces = get_backend("reference").Settings().bounces
-    native, w, h = native_scene(path, width, max_depth=bounces + 2)
+    native, w, h = native_scene(path, width, max_depth=bounces + 2, integrator=integrator)
     scene = load_stage(path, resolution=(w, h))
     assert "indirect" in scene.effects.aovs, "the native path tracer renders every bounce"
     result = render_scene(scene, "reference", spp=GIPIPE_SPP, seed=seed, cache_dir="off")
