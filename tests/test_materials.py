@@ -723,7 +723,8 @@ def test_partial_opacity_lets_light_and_view_through(tmp_path, name):
     lets 1 - alpha of the sun through to: alpha 0.9 + (1 - alpha)^2 0.5 per column (0.5, 0.522,
     0.656, 0.9), pooled over each column's pixels (48 x 48): Monte Carlo backends within 5
     standard errors (the variance layer; else the pixels' spread) plus 1%, the others (an
-    ordered dither) within 3%. Rendered opaque, as before, every column read 0.9."""
+    8 x 8 ordered dither: steps of 1/64 and blocks cut by the columns' edges; measured 1.0%)
+    within 3%. Rendered opaque, as before, every column read 0.9."""
     backend = get_backend(name)
     try:
         backend.check_available()

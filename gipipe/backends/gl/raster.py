@@ -601,7 +601,7 @@ def shade_direct(scene, gbuffer: GBuffer, settings: RasterSettings | None = None
     ctx = get_context()
     w, h = gbuffer.width, gbuffer.height
     world_from_camera_view = rigid_camera(gbuffer.camera)[0]
-    lights = [l for l in scene.lights if l.type != "dome"
+    lights = [l for l in scene.lights if l.type != "dome" and l.emits()
               and not (l.type == "mesh" and l.mesh_index is None)]
 
     visibility: dict[int, object] = {}
@@ -898,6 +898,9 @@ class RasterBackend(Backend):
         result.log.append(f"raster: {len(scene.lights)} light(s), shadows "
                           f"{'on' if settings.shadows else 'off'}, "
                           f"{settings.shadow_samples} sample(s) per area light")
+        dark = [l.path for l in scene.lights if not l.emits()]
+        if dark:
+            result.log.append(f"raster: {', '.join(dark)}: emit no light; left out")
         gbuffer.release()
         if lighting is not None:
             lighting.release()
