@@ -91,13 +91,14 @@ class Material:
         return self.opacity_threshold > 0 and (self.opacity_texture is not None
                                                or self.opacity < self.opacity_threshold)
 
-    @property
+    @cached_property
     def partially_transparent(self) -> bool:
         """opacityThreshold 0 and an opacity below 1 somewhere (a constant, or a texture, often
         an RGBA texture's alpha): UsdPreviewSurface's partial transparency. Rendered as
         presence (stochastic transparency): a ray meeting the surface stops there with
         probability ``opacity`` and passes on otherwise, whatever it is (camera, AO, shadow,
-        bounce), so the expected result is the opacity-weighted blend; docs/reference.md."""
+        bounce), so the expected result is the opacity-weighted blend; docs/reference.md.
+        Cached: it reads every texel of the opacity texture."""
         if self.opacity_threshold > 0:
             return False
         if self.opacity_texture is None:
