@@ -39,8 +39,9 @@ def cache_root(setting: str = "") -> Path | None:
 # reference gipipe score renders; "box" renders the same pixels as 5; 7: normal maps shade
 # with gipipe_normalmap, whose diffuse light does not depend on the view, normalmap.py; 8: no
 # ray through a crease leaks, Embree's robust mode and secondary rays leaving from their
-# arriving segment, gipipe/backends/mitsuba/rays.py).
-REFERENCE_VERSION = 8
+# arriving segment, gipipe/backends/mitsuba/rays.py; 9: lights of zero power left out, an
+# emitting mesh's textures read at its own st, partial opacity rendered, translate.py).
+REFERENCE_VERSION = 9
 
 
 def cache_key(scene, settings, plan) -> str:
