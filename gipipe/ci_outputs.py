@@ -2,10 +2,10 @@
 
 - `write_junit`: JUnit XML, the format GitHub test-report actions and GitLab's
   ``artifacts:reports:junit`` read. One ``<testcase>`` per gated (stage, backend/preset, aov):
-  ``classname`` the stage, ``name`` ``backend/preset aov``. It fails when any of its rows
-  regressed, went missing or is not finite; the failure message names those rows with run value,
-  baseline, tolerance (and z when the gate computed one); the body lists every failing row.
-  A case whose rows are all new (no baseline yet) is ``<skipped>``.
+  ``classname`` the stage, ``name`` ``backend/preset aov``. It fails when any of its findings
+  fails (a regression, an improvement, a missing job, a non-finite image, a biased reference);
+  the failure message names those findings with run value, baseline, tolerance (and z when the
+  gate computed one); the body lists every failing one.
 - `write_summary`: a Markdown summary (GitHub's ``$GITHUB_STEP_SUMMARY``, a merge-request
   comment): the verdict, the counts, and a table of the regressions and improvements, each row
   linking to its stage in the report.
@@ -19,14 +19,17 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 
 from gipipe.io.atomic import write_text
-from gipipe.io.csv import KEY
 
-FAILING = ("regression", "missing", "not-finite")
-_CASE = (KEY.index("stage"), KEY.index("backend"), KEY.index("preset"), KEY.index("aov"))
+# A finding's key is (stage, backend, preset, aov, region, metric), as `gipipe.gate.Finding`.
+FIELDS = ("stage", "backend", "preset", "aov", "region", "metric")
+
+
+def _fields(key: tuple[str, ...]) -> dict[str, str]:
+    return dict(zip(FIELDS, key))
 
 
 def _case_key(key: tuple[str, ...]) -> tuple[str, str, str, str]:
-    return tuple(key[i] for i in _CASE)
+    return tuple(key[:4])
 
 
 def _number(value) -> str:
@@ -38,7 +41,7 @@ def _number(value) -> str:
 def describe(finding) -> str:
     """One line for a compared row: ``all/mse regression: run 0.0123, baseline 0.01, tolerance
     0.0002 (z 3.1)``."""
-    region, metric = finding.key[KEY.index("region")], finding.key[KEY.index("metric")]
+    region, metric = _fields(finding.key)["region"], _fields(finding.key)["metric"]
     text = (f"{region}/{metric} {finding.status}: run {_number(finding.value)}, baseline "
             f"{_number(finding.baseline)}")
     if finding.tolerance is not None:
@@ -60,25 +63,19 @@ def write_junit(path: str | Path, report, name: str = "gipipe gate") -> Path:
     """The gate's findings as one JUnit ``<testsuite>`` (atomic write). Returns the path."""
     cases = _cases(report)
     suite = ET.Element("testsuite", name=name, tests=str(len(cases)))
-    failures = skipped = 0
+    failures = 0
     for (stage, backend, preset, aov), findings in cases.items():
         case = ET.SubElement(suite, "testcase", classname=stage, name=f"{backend}/{preset} {aov}")
-        bad = [f for f in findings if f.status in FAILING]
+        bad = [f for f in findings if f.fails]
         if bad:
             failures += 1
             message = f"{len(bad)} of {len(findings)} rows fail: " + "; ".join(
                 describe(f) for f in bad[:3]) + ("; ..." if len(bad) > 3 else "")
             failure = ET.SubElement(case, "failure", message=message, type="regression")
             failure.text = "\n".join(describe(f) for f in bad) + "\n"
-        elif all(f.status == "new" for f in findings):
-            skipped += 1
-            ET.SubElement(case, "skipped", message=f"{len(findings)} new rows, no baseline yet")
-        better = [f for f in findings if f.status == "improvement"]
-        if better:
-            ET.SubElement(case, "system-out").text = "\n".join(describe(f) for f in better) + "\n"
     suite.set("failures", str(failures))
     suite.set("errors", "0")
-    suite.set("skipped", str(skipped))
+    suite.set("skipped", "0")
     ET.indent(suite)
     text = ET.tostring(suite, encoding="unicode", xml_declaration=True)
     path = Path(path)
@@ -97,30 +94,28 @@ def write_summary(path: str | Path, report, run_path, baseline_path,
     ``#stage-<name>`` anchors are linked from each row); None leaves the links out."""
     counts = report.counts()
     verdict = "PASS" if report.passed else "FAIL"
-    order = ("pass", "improvement", "new", "regression", "missing", "not-finite")
+    order = ("pass", "improvement", "regression", "missing", "not-finite", "biased-reference")
     lines = [f"## gipipe gate: {verdict}", "",
              f"`{_md(run_path)}` against `{_md(baseline_path)}`: "
              + (", ".join(f"{counts[s]} {s}" for s in order if counts.get(s)) or "no rows") + ".",
              ""]
     if report_url:
         lines += [f"Report: [{_md(report_url)}]({report_url})", ""]
-    shown = sorted(report.by_status(*FAILING, "improvement"),
+    shown = sorted((f for f in report.findings if f.fails),
                    key=lambda f: (f.status == "improvement", f.key))
     if shown:
         lines += ["| status | stage | backend/preset | aov | region | metric | baseline | run "
                   "| change | tolerance |",
                   "|---|---|---|---|---|---|---:|---:|---:|---:|"]
         for f in shown:
-            stage, backend, preset, aov, region, metric = (
-                f.key[KEY.index(c)] for c in ("stage", "backend", "preset", "aov", "region",
-                                              "metric"))
+            stage, backend, preset, aov, region, metric = (_fields(f.key)[c] for c in FIELDS)
             stage_cell = _md(stage)
             if report_url:
                 stage_cell = f"[{stage_cell}]({report_url}#stage-{stage})"
             change = ""
             if f.value is not None and f.baseline and math.isfinite(f.value):
                 change = f"{100 * (f.value - f.baseline) / abs(f.baseline):+.1f} %"
-            mark = {"improvement": "improvement"}.get(f.status, f"**{f.status}**")
+            mark = f"**{f.status}**"
             lines.append(f"| {mark} | {stage_cell} | {_md(backend)}/{_md(preset)} | {_md(aov)} "
                          f"| {_md(region)} | {_md(metric)} | {_number(f.baseline)} "
                          f"| {_number(f.value)} | {change} | {_number(f.tolerance)} |")

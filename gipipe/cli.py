@@ -412,13 +412,14 @@ def report(folder: Path = typer.Argument(..., help="Output folder of gipipe scor
 
 
 @app.command()
-def gate(metrics: Path = typer.Argument(..., help="metrics.csv of a run, a score folder (its "
-                                                  "images against a baseline folder), or an "
-                                                  "EXR with --image-test."),
-         baseline: Path = typer.Option(..., "--baseline", help="Baseline CSV (or EXR)."),
+def gate(metrics: Path = typer.Argument(..., help="A score folder (its images against a "
+                                                  "baseline folder), or an EXR with "
+                                                  "--image-test."),
+         baseline: Path = typer.Option(..., "--baseline", help="Baseline folder (or EXR)."),
          rules: Optional[Path] = typer.Option(None, "--rules", help="Tolerances (TOML); see "
                                                                     "docs/scoring.md."),
-         update: bool = typer.Option(False, "--update", help="Rewrite the baseline from the run."),
+         update: bool = typer.Option(False, "--update", help="Write the baseline folder from the "
+                                     "run (the first time, and after an intended change)."),
          image_test: Optional[str] = typer.Option(None, "--image-test",
                                                   help="Compare two EXRs instead: blender "
                                                        "(deterministic) or mitsuba (Monte "
@@ -429,38 +430,29 @@ def gate(metrics: Path = typer.Argument(..., help="metrics.csv of a run, a score
                                                 "summary of regressions and improvements."),
          report_url: Optional[str] = typer.Option(None, "--report-url", help="Link the summary's "
                                                   "rows to this report page.")):
-    """CI regression gate: exit 0 pass, 1 regression / NaN / missing row, 2 bad input."""
+    """CI regression gate: exit 0 pass, 1 a change / NaN / missing job, 2 bad input."""
     from gipipe.gate import print_gate, print_image_gate
 
     if image_test is not None:
         from gipipe.gate import gate_images
 
         if junit is not None or summary is not None:
-            raise GipipeError("--junit and --summary report the metrics gate; they do not "
+            raise GipipeError("--junit and --summary report the folder gate; they do not "
                               "apply with --image-test")
 
         results = gate_images(metrics, baseline, image_test)
         print_image_gate(results)
         raise typer.Exit(0 if all(r.passed for _, r in results) else 1)
-    if metrics.is_dir():  # a score folder against a baseline folder (gipipe.gate.gate_folder)
-        from gipipe.gate import gate_folder, load_image_rules, write_folder_baseline
+    from gipipe.gate import CSV_GATE_RETIRED, gate_folder, load_image_rules, \
+        write_folder_baseline
 
-        if update:
-            typer.echo(f"baseline written: {write_folder_baseline(metrics, baseline)}")
-            raise typer.Exit(0)
-        report = gate_folder(metrics, baseline, load_image_rules(rules))
-        print_gate(report, metrics, baseline)
-        raise typer.Exit(0 if report.passed else 1)
-    from gipipe.gate import compare, load_rules
-    from gipipe.io.csv import read_metrics, write_metrics
-
-    run_rows, base_rows = read_metrics(metrics), None
-    rule_set = load_rules(rules)
-    if update and not baseline.exists():
-        base_rows = []
-    else:
-        base_rows = read_metrics(baseline)
-    report = compare(run_rows, base_rows, rule_set, str(baseline))
+    if not metrics.is_dir():
+        raise GipipeError(CSV_GATE_RETIRED.format(path=metrics) if metrics.suffix == ".csv"
+                          else f"{metrics}: not a score folder (gipipe score --out DIR)")
+    if update:
+        typer.echo(f"baseline written: {write_folder_baseline(metrics, baseline)}")
+        raise typer.Exit(0)
+    report = gate_folder(metrics, baseline, load_image_rules(rules))
     print_gate(report, metrics, baseline)
     if junit is not None or summary is not None:
         from gipipe.ci_outputs import write_junit, write_summary
@@ -469,13 +461,6 @@ def gate(metrics: Path = typer.Argument(..., help="metrics.csv of a run, a score
             write_junit(junit, report)
         if summary is not None:
             write_summary(summary, report, metrics, baseline, report_url)
-    if update:
-        if report.by_status("not-finite"):
-            typer.echo("gipipe: baseline not updated: the run has NaN/Inf values", err=True)
-            raise typer.Exit(1)
-        write_metrics(baseline, run_rows)
-        typer.echo(f"baseline updated: {baseline} ({len(run_rows)} rows)")
-        raise typer.Exit(0)
     raise typer.Exit(0 if report.passed else 1)
 
 

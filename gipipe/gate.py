@@ -1,56 +1,50 @@
-"""The CI regression gate: compare a metrics CSV with a committed baseline, row by row.
+"""The CI regression gate: a score folder against a baseline folder, judged by what changed.
 
-Each (stage, backend, preset, aov, region, metric) of the baseline must be in the run, finite,
-and no worse than the baseline by more than its tolerance ``abs + rel * |baseline|`` (the
-`numpy.isclose` form). Errors are lower-is-better; ``psnr`` and ``ssim`` higher-is-better. A run
-row the baseline lacks is reported as new and does not fail. Timing columns are never gated
-(they measure the machine, not the approximation).
-
-Rules file (TOML), every key optional::
-
-    [default]            # applies to every metric
-    rel = 0.02           # relative tolerance, fraction of |baseline|
-    abs = 1e-6           # absolute tolerance, in the metric's unit
-    [metrics.psnr]       # one table per metric name or fnmatch pattern ("flip_*")
-    abs = 0.25           # dB
-    direction = "higher" # "lower" | "higher"; default from `gipipe.metrics`
-
-An exact metric name wins over a pattern; among patterns the first in the file wins. Unknown keys
-are errors.
-
-A run row whose ``reference_non_finite`` is above 0 fails whatever its value: the reference
-replaced that many NaN/Inf values by 0, so it is biased and nothing scored against it holds.
-
-Exit codes (``gipipe gate``): 0 pass, 1 regression (or NaN/Inf, or a missing row, or a biased
-reference), 2 bad input.
-
-The score-folder gate (`gate_folder`, ``gipipe gate OUT_DIR --baseline BASELINE_DIR``) tests
-what changed instead of re-measuring numbers: the baseline keeps each approximation's images
-and the mean reference with its variance, and a run fails where
+``gipipe gate OUT_DIR --baseline BASELINE_DIR [--rules RULES.toml] [--update]`` (`gate_folder`,
+`write_folder_baseline`). The baseline keeps each approximation's images and the mean reference
+with its variance, and a run fails where
 
 - an approximation's paired difference delta = MSE(new, r) - MSE(old, r) against the *run's*
   mean reference r (`gipipe.metrics.mse_delta`: the reference's noise in the two MSEs cancels
-  but for 2 mean((new - old) e)) has |z| above the Sidak threshold over every gated row at
+  but for 2 mean((new - old) e)) has |z| above the Sidak threshold over every gated test at
   family-wise level `IMAGE_GATE_ALPHA` **and** |delta| exceeds the practical tolerance
   ``abs + rel * MSE(old, r)`` (``[images]`` in the rules file). Better counts as a change too:
   a significant improvement also fails (status ``improvement``), so the baseline is refreshed
-  together with the change that moved it;
-- with the baseline's seed, the reference moves at all: it repeats its random numbers, so it
-  is compared as a deterministic image (a pixel channel moves by more than
-  `REFERENCE_REPEAT_REL` of its value). With another seed it is a new Monte Carlo estimate and
-  fails Mitsuba's per-pixel image test (`gipipe.metrics.mitsuba_gate`) against the baseline
-  reference, or its pooled form (per AOV and channel, the sum of the differences against the
-  sum of both variances, Sidak-corrected like the rows above). At 32x32 and 256 spp the pooled
-  test sees a bias of about 1 % of an AOV's mean; one bounce fewer of eight (-0.4 % of the
-  Cornell box's indirect light) is only caught with the baseline's seed.
+  together with the change that moved it. A Monte Carlo backend's (the bake's) own noise is
+  added to the standard error, estimated from the two renders' difference;
+- the reference, a new Monte Carlo estimate whatever the seed and the CPU, is compared with
+  the baseline's by `gipipe.metrics.compare_estimates`: every variance raised to a float32
+  round-off floor, a per-pixel Welch test at the Sidak level finds outlier pixels (more than
+  `REFERENCE_OUTLIER_FRACTION` of them fail), and a pooled z per AOV and channel over the other
+  pixels, Sidak-corrected with the rows above, sees a bias of every pixel;
+- with the baseline's seed, as an extra signal, the reference and a Monte Carlo backend repeat
+  their random numbers, so a pixel channel that moves by more than `REFERENCE_REPEAT_REL` of its
+  value has moved, and more than `REFERENCE_REPEAT_FRACTION` of them moving fails: that limit
+  is measured against what another CPU's vector width moves;
+- the run's reference replaced NaN/Inf values (``reference_non_finite`` in its metrics.csv):
+  it is biased, and nothing scored against it holds (status ``biased-reference``).
 
-``reference-noise`` images are not gated; timings never are. The rows go into the same
-`GateReport` as the CSV gate (metric ``mse_delta`` for approximations; ``moved_fraction``, or
-``image_test`` and ``pooled_z``, for the reference).
+``reference-noise`` images are not gated; timings never are. Findings are a `GateReport`
+(metric ``mse_delta`` for approximations; ``outlier_fraction``, ``pooled_z`` and
+``moved_fraction`` for the reference).
+
+Rules file (TOML), every key optional::
+
+    [images]             # the practical tolerance of every approximation
+    rel = 0.01           # fraction of MSE(old, r)
+    abs = 1e-7           # in the AOV's squared unit
+    [images.backends.ssao]
+    rel = 0.02           # one backend's own tolerance
+
+The metrics-CSV gate (``gipipe gate METRICS.csv --baseline BASE.csv``) is retired
+(`CSV_GATE_RETIRED`): a CSV holds one value and one standard error per row, so it can only
+compare two runs unpaired, and a sound test of that kind misses every planted change of
+docs/scoring.md while the old tolerance test failed on a seed change.
+
+Exit codes (``gipipe gate``): 0 pass, 1 a failing finding, 2 bad input.
 """
 from __future__ import annotations
 
-import fnmatch
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -59,12 +53,12 @@ from pathlib import Path
 import numpy as np
 
 from gipipe.errors import GipipeError
-from gipipe.io.csv import KEY, row_key
-from gipipe.metrics import HIGHER_IS_BETTER
 
-DEFAULT_REL = 0.02   # 2 %: above the run-to-run jitter of llvmpipe rasterisation across Mesa builds
-DEFAULT_ABS = 1e-6   # below it, differences are float32 round-off of near-zero errors
-_RULE_KEYS = {"rel", "abs", "direction"}
+# One line, so that a CI log that ran the retired command says what to run instead.
+CSV_GATE_RETIRED = (
+    "{path}: the metrics-CSV gate is retired (unpaired numbers cannot tell a change from "
+    "reference noise: docs/scoring.md, 'The gate'); gate the score folder instead: gipipe gate "
+    "OUT_DIR --baseline BASELINE_DIR (--update writes the baseline folder; docs/ci.md)")
 
 
 class RulesError(GipipeError):
@@ -72,102 +66,26 @@ class RulesError(GipipeError):
 
 
 @dataclass(frozen=True)
-class Rule:
-    rel: float = DEFAULT_REL
-    abs: float = DEFAULT_ABS
-    direction: str | None = None  # None: from the metric name
-
-    def higher_is_better(self, metric: str) -> bool:
-        if self.direction is not None:
-            return self.direction == "higher"
-        return metric in HIGHER_IS_BETTER
-
-    def tolerance(self, baseline: float) -> float:
-        return self.abs + self.rel * abs(baseline)
-
-
-@dataclass
-class Rules:
-    default: Rule = field(default_factory=Rule)
-    metrics: dict[str, Rule] = field(default_factory=dict)  # name or pattern -> rule, file order
-
-    def for_metric(self, metric: str) -> Rule:
-        if metric in self.metrics:
-            return self.metrics[metric]
-        for pattern, rule in self.metrics.items():
-            if fnmatch.fnmatchcase(metric, pattern):
-                return rule
-        return self.default
-
-
-def _rule(path, where: str, table, base: Rule) -> Rule:
-    if not isinstance(table, dict):
-        raise RulesError(f"{path}: [{where}] must be a table")
-    unknown = sorted(set(table) - _RULE_KEYS)
-    if unknown:
-        raise RulesError(f"{path}: [{where}]: unknown key(s) {', '.join(unknown)}; "
-                         f"valid: {', '.join(sorted(_RULE_KEYS))}")
-    values = {"rel": base.rel, "abs": base.abs, "direction": base.direction}
-    for key in ("rel", "abs"):
-        if key in table:
-            v = table[key]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
-                    or v < 0:
-                raise RulesError(f"{path}: [{where}] {key} = {v!r}: expected a number >= 0")
-            values[key] = float(v)
-    if "direction" in table:
-        if table["direction"] not in ("lower", "higher"):
-            raise RulesError(f"{path}: [{where}] direction = {table['direction']!r}: "
-                             "expected 'lower' or 'higher'")
-        values["direction"] = table["direction"]
-    return Rule(**values)
-
-
-def load_rules(path: str | Path | None) -> Rules:
-    """Rules from a TOML file (`RulesError` when malformed); the defaults when ``path`` is None."""
-    if path is None:
-        return Rules()
-    try:
-        data = tomllib.loads(Path(path).read_text())
-    except (OSError, UnicodeDecodeError) as exc:
-        raise RulesError(f"{path}: cannot read: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise RulesError(f"{path}: not valid TOML: {exc}") from None
-    data.pop("images", None)  # the folder gate's table: `load_image_rules`
-    unknown = sorted(set(data) - {"default", "metrics"})
-    if unknown:
-        raise RulesError(f"{path}: unknown table(s) {', '.join(unknown)}; valid: default, metrics")
-    default = _rule(path, "default", data.get("default", {}), Rule())
-    metrics_table = data.get("metrics", {})
-    if not isinstance(metrics_table, dict):
-        raise RulesError(f"{path}: [metrics] must be a table of tables")
-    metrics = {name: _rule(path, f"metrics.{name}", table, default)
-               for name, table in metrics_table.items()}
-    return Rules(default, metrics)
-
-
-@dataclass(frozen=True)
 class Finding:
-    """One compared row. status: pass | regression | improvement | missing | not-finite | new
+    """One gated test. status: pass | regression | improvement | missing | not-finite
     | biased-reference (value: the reference's count of non-finite values)."""
 
-    key: tuple[str, ...]
+    key: tuple[str, ...]            # (stage, backend, preset, aov, region, metric)
     status: str
     baseline: float | None
     value: float | None
     tolerance: float | None = None
-    z: float | None = None          # the folder gate's paired z (None in the CSV gate)
+    z: float | None = None          # the paired or pooled z, where the test computes one
 
     @property
     def fails(self) -> bool:
-        # The folder gate's improvements fail too: significant change either way (module doc).
-        return self.status in ("regression", "missing", "not-finite",
-                               "biased-reference") or \
-            (self.status == "improvement" and self.z is not None)
+        # Improvements fail too: significant change either way (module doc).
+        return self.status in ("regression", "improvement", "missing", "not-finite",
+                               "biased-reference")
 
     @property
     def label(self) -> str:
-        return "/".join(k for k in self.key if k)   # a single frame's empty frame left out
+        return "/".join(k for k in self.key if k)
 
 
 @dataclass
@@ -186,48 +104,6 @@ class GateReport:
         for f in self.findings:
             out[f.status] = out.get(f.status, 0) + 1
         return out
-
-
-def _finite(value) -> bool:
-    return isinstance(value, float) and math.isfinite(value)
-
-
-def compare(run_rows: list[dict], baseline_rows: list[dict], rules: Rules | None = None,
-            baseline_name: str = "baseline") -> GateReport:
-    """Compare every baseline row with the run (see the module doc for the verdicts)."""
-    rules = rules or Rules()
-    run = {row_key(r): r for r in run_rows}
-    findings = []
-    for base_row in baseline_rows:
-        key = row_key(base_row)
-        base = base_row["value"]
-        if not _finite(base):
-            label = "/".join(k for k in key if k)
-            raise GipipeError(f"{baseline_name}: row {label} has value {base!r}; "
-                              "a baseline must be finite")
-        if key not in run:
-            findings.append(Finding(key, "missing", base, None))
-            continue
-        value = run[key]["value"]
-        if not _finite(value):
-            findings.append(Finding(key, "not-finite", base, value))
-            continue
-        rule = rules.for_metric(key[KEY.index("metric")])
-        tolerance = rule.tolerance(base)
-        worse_by = (base - value) if rule.higher_is_better(key[KEY.index("metric")]) else (value - base)
-        status = ("regression" if worse_by > tolerance else
-                  "improvement" if worse_by < -tolerance else "pass")
-        findings.append(Finding(key, status, base, value, tolerance))
-    baseline_keys = {row_key(r) for r in baseline_rows}
-    for key, row in run.items():
-        if key not in baseline_keys:
-            status = "new" if _finite(row["value"]) else "not-finite"
-            findings.append(Finding(key, status, None, row["value"]))
-    for key, row in run.items():
-        if (row.get("reference_non_finite") or 0) > 0:
-            findings.append(Finding(key, "biased-reference", None,
-                                    float(row["reference_non_finite"])))
-    return GateReport(findings)
 
 
 # --------------------------------------------------------------------------------------------
@@ -293,6 +169,11 @@ def load_image_rules(path: str | Path | None) -> ImageRules:
         data = tomllib.loads(Path(path).read_text())
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
         raise RulesError(f"{path}: cannot read: {exc}") from None
+    unknown = sorted(set(data) - {"images"})
+    if unknown:
+        raise RulesError(f"{path}: unknown table(s) {', '.join(unknown)}; valid: images"
+                         + (" (default and metrics were the retired metrics-CSV gate's)"
+                            if set(unknown) & {"default", "metrics"} else ""))
     table = data.get("images", {})
     if not isinstance(table, dict):
         raise RulesError(f"{path}: [images] must be a table")
@@ -339,13 +220,39 @@ def _scored_jobs(out: Path) -> dict[str, list[tuple[str, str]]]:
 # (float round-off of another CPU's vector width stays far below; one bounce fewer of eight
 # moves the Cornell box's indirect pixels by ~0.4 % on average).
 REFERENCE_REPEAT_REL = 1e-4
-# ... and the repeat fails when more than this fraction of pixel channels moved. The LLVM JIT
-# compiles for the host's vector ISA (AVX2 or AVX-512, where FMA contraction differs), so on
-# another CPU a path that grazes an edge can branch the other way and a few pixels move by
-# their own noise: 0.16 % of the Cornell box's indirect channels between an AMD EPYC (AVX2) and
-# the machine that made the baseline. Planted changes move far more (half the bake's AO
-# samples: 25 %; one bounce fewer of eight: 50-56 %).
-REFERENCE_REPEAT_FRACTION = 0.01
+# ... and the repeat fails when more than this fraction of pixel channels moved. Not 0: the
+# LLVM JIT compiles for the host's vector width and ISA, and the lanes' FMA contraction and
+# reduction order follow it, so on another CPU a path that grazes an edge can branch the other
+# way and some pixels move by their own noise. Measured on the CI stages at seed 0 against a
+# baseline made at 8 lanes: 0.29-0.59 % of the Cornell box's indirect / beauty channels at 16
+# and 4 lanes on one AVX-512 machine, 0.49-1.07 % against the baseline made on an AVX2 machine.
+# Planted changes move far more (half the bake's AO samples: 25-69 %; one bounce fewer of
+# eight: 48-56 %), so the limit sits between, about 5x over the widest spread measured.
+REFERENCE_REPEAT_FRACTION = 0.05
+# A reference fails when more than this fraction of its pixels are outliers (Welch's test at
+# the Sidak level, `gipipe.metrics.compare_estimates`): pixels whose primary ray passes through
+# a crease of the geometry may hit either wall on a CPU of another vector width.
+REFERENCE_OUTLIER_FRACTION = 0.02
+
+
+def _biased_references(out: Path, preset: str) -> list[Finding]:
+    """A ``biased-reference`` finding per (stage, AOV) whose reference replaced NaN/Inf values
+    by 0 (``reference_non_finite`` of the run's metrics.csv rows; value: the count)."""
+    from gipipe.io.csv import read_metrics
+    from gipipe.io.outputs import REFERENCE
+
+    try:
+        rows = read_metrics(Path(out) / "metrics.csv")
+    except (OSError, GipipeError):
+        return []   # the stages' findings say what is missing
+    counts: dict[tuple[str, str], int] = {}
+    for row in rows:
+        count = row.get("reference_non_finite") or 0
+        if count > 0:
+            where = (row["stage"], row["aov"])
+            counts[where] = max(counts.get(where, 0), int(count))
+    return [Finding((stage, REFERENCE, preset, aov, "all", "non_finite"), "biased-reference",
+                    None, float(count)) for (stage, aov), count in sorted(counts.items())]
 
 
 def _is_monte_carlo(backend: str) -> bool:
@@ -365,6 +272,16 @@ def _seed(settings_json: str):
         return json.loads(settings_json).get("seed")
     except (ValueError, AttributeError):
         return None
+
+
+def _spp(settings_json: str):
+    import json
+
+    try:
+        spp = json.loads(settings_json).get("spp")
+    except (ValueError, AttributeError):
+        return None
+    return int(spp) if isinstance(spp, (int, float)) and spp >= 1 else None
 
 
 def _moved_fraction(new: np.ndarray, old: np.ndarray) -> float:
@@ -433,7 +350,7 @@ def gate_folder(out, baseline, rules: ImageRules | None = None) -> GateReport:
         raise GipipeError(f"{baseline / BASELINE_FILE}: not a gate baseline ({exc}); make one "
                           "with gipipe gate OUT --baseline DIR --update") from None
     tests: list[dict] = []   # every gated statistic, decided once the family size is known
-    findings: list[Finding] = []
+    findings = _biased_references(out, preset)
     for stage, pairs in jobs.items():
         try:
             old_ref, old_meta = read_layers(baseline / safe_name(stage) / REFERENCE_FILE)
@@ -449,32 +366,25 @@ def gate_folder(out, baseline, rules: ImageRules | None = None) -> GateReport:
             continue
         same_seed = _seed(reference.settings_json) is not None and \
             _seed(reference.settings_json) == _seed(old_meta.get("gipipe:settings", "{}"))
+        samples = (_spp(reference.settings_json), _spp(old_meta.get("gipipe:settings", "{}")))
         for aov, image in reference.images.items():
             if aov not in old_ref:
                 continue
             key = (stage, REFERENCE, preset, aov, "all")
-            if same_seed:   # the same random numbers: any difference is a change
+            result = M.compare_estimates(image, old_ref[aov], reference.variances.get(aov),
+                                         old_ref.get(f"{aov}_var"), *samples)
+            findings.append(Finding(key + ("outlier_fraction",), "pass"
+                                    if result.outlier_fraction <= REFERENCE_OUTLIER_FRACTION
+                                    else "regression", None, result.outlier_fraction,
+                                    REFERENCE_OUTLIER_FRACTION))
+            worst = float(np.max(np.abs(result.pooled_z)))
+            tests.append({"key": key + ("pooled_z",), "z": worst, "delta": None,
+                          "baseline": 0.0, "value": worst, "count": result.pooled_z.size})
+            if same_seed:   # the same random numbers: an extra signal (module doc)
                 moved = _moved_fraction(image, old_ref[aov])
                 findings.append(Finding(key + ("moved_fraction",), "pass"
                                         if moved <= REFERENCE_REPEAT_FRACTION else "regression",
-                                        REFERENCE_REPEAT_FRACTION, moved))
-                continue
-            new_var = reference.variances.get(aov)
-            old_var = old_ref.get(f"{aov}_var")
-            result = M.mitsuba_gate(image, old_ref[aov], new_var, old_var)
-            findings.append(Finding(key + ("image_test",), "pass" if result.passed
-                                    else "regression", M.MITSUBA_PASS_FRACTION,
-                                    result.fraction))
-            diff = image.astype(np.float64) - old_ref[aov]
-            var = sum(v.astype(np.float64) for v in (new_var, old_var) if v is not None)
-            axes = (0, 1)
-            spread = np.sqrt(np.sum(var, axis=axes)) if np.ndim(var) else np.zeros(1)
-            pooled = np.sum(diff, axis=axes)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                z = np.where(spread > 0, pooled / spread, np.where(pooled == 0, 0.0, np.inf))
-            worst = float(np.max(np.abs(np.atleast_1d(z))))
-            tests.append({"key": key + ("pooled_z",), "z": worst, "delta": None,
-                          "baseline": 0.0, "value": worst, "two_sided": True})
+                                        None, moved, REFERENCE_REPEAT_FRACTION))
         # Approximations are gated on the surfaces (GI, not the filter mismatch at emitters
         # and the background, which a change to an approximation never moves anyway).
         regions = read_regions(out, stage)
@@ -504,7 +414,8 @@ def gate_folder(out, baseline, rules: ImageRules | None = None) -> GateReport:
                     moved = _moved_fraction(new[aov], old_image)
                     findings.append(Finding(key + (aov, "all", "moved_fraction"),
                                             "pass" if moved <= REFERENCE_REPEAT_FRACTION
-                                            else "regression", REFERENCE_REPEAT_FRACTION, moved))
+                                            else "regression", None, moved,
+                                            REFERENCE_REPEAT_FRACTION))
                 row_key = key + (aov, region, "mse_delta")
                 if aov not in new or aov not in reference.variances:
                     findings.append(Finding(row_key, "missing", None, None))
@@ -514,8 +425,9 @@ def gate_folder(out, baseline, rules: ImageRules | None = None) -> GateReport:
                     continue
                 r, v = reference.aovs[aov].data, reference.variances[aov]
                 delta, se = M.mse_delta(new[aov], old_image, r, v, mask)
-                if _is_monte_carlo(backend) and not repeats:
-                    # Two renders with different seeds: their own noise moves delta too.
+                if _is_monte_carlo(backend):
+                    # Two renders with other seeds, or with one seed on a CPU of another
+                    # vector width: their own noise moves delta too (0 for a bit-exact repeat).
                     se = math.hypot(se, M.mse_delta_self_noise(new[aov], old_image, r, mask))
                 before = M.mse(old_image, r, mask)
                 z = delta / se if se > 0 else (0.0 if delta == 0 else math.copysign(math.inf,
@@ -523,7 +435,8 @@ def gate_folder(out, baseline, rules: ImageRules | None = None) -> GateReport:
                 tests.append({"key": row_key, "z": z, "delta": delta, "baseline": before,
                               "value": before + delta,
                               "tolerance": rules.tolerance(backend, before)})
-    threshold = M.sidak_z(len(tests), IMAGE_GATE_ALPHA)
+    # A pooled reference test counts once per channel it tests.
+    threshold = M.sidak_z(sum(t.get("count", 1) for t in tests), IMAGE_GATE_ALPHA)
     for t in tests:
         if t["delta"] is None:   # the reference's pooled test: significance alone
             status = "regression" if abs(t["z"]) > threshold else "pass"
@@ -560,18 +473,14 @@ def print_gate(report: GateReport, run_path, baseline_path, console=None) -> Non
         style = {"regression": "red", "missing": "red", "not-finite": "red",
                  "biased-reference": "red", "improvement": "green"}
         for f in sorted(shown, key=lambda f: (f.status != "improvement", f.key), reverse=True):
-            names = list(f.key)
-            if len(names) == len(KEY):           # a metrics row: a shot's frame with its stage
-                frame = names.pop(KEY.index("frame"))
-                names[0] = f"{names[0]} {frame}" if frame else names[0]
-            cells = [f"[{style[f.status]}]{f.status}[/]"] + [escape(k) for k in names]
+            cells = [f"[{style[f.status]}]{f.status}[/]"] + [escape(k) for k in f.key]
             cells += ["" if v is None else f"{v:.6g}" for v in (f.baseline, f.value, f.tolerance)]
             if with_z:
                 cells.append("" if f.z is None else f"{f.z:.3g}")
             table.add_row(*cells)
         console.print(table)
     counts = report.counts()
-    summary = ", ".join(f"{counts[s]} {s}" for s in ("pass", "improvement", "new", "regression",
+    summary = ", ".join(f"{counts[s]} {s}" for s in ("pass", "improvement", "regression",
                                                       "missing", "not-finite",
                                                       "biased-reference") if counts.get(s))
     verdict = "[green]PASS[/]" if report.passed else "[red]FAIL[/]"

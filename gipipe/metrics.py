@@ -659,3 +659,105 @@ def mitsuba_gate(test, reference, test_variance=None, reference_variance=None,
     return GateResult(passed, fraction,
                       f"{fraction:.4%} of {n} pixel channels consistent at Sidak-corrected "
                       f"alpha {corrected:.3g} (need {pass_fraction:.2%})")
+
+
+# --------------------------------------------------------------------------------------------
+# Two Monte Carlo estimates of one image, judged the same on every CPU and seed
+# --------------------------------------------------------------------------------------------
+
+# The variance floor: a pixel's estimate is only known to float32 round-off, whatever its
+# sample variance says. With pixel-centre sampling every sample of an emitter's pixel is the
+# same Le, so its one-pass variance is exactly 0, while the float32 sum of the samples follows
+# the SIMD lane count (16 lanes with AVX-512, 8 with AVX2) and moves the mean by 1-2 ulps
+# (measured on the Cornell box's emission). The floor's standard deviation is this many ulps of
+# the value ...
+VARIANCE_FLOOR_ULPS = 8.0
+# ... plus this absolute term (AO and radiance units), so a black pixel has a floor too.
+VARIANCE_FLOOR_ABS = 1e-9
+# A pixel is an outlier when any channel's Welch t exceeds the Sidak threshold over every pixel
+# channel at this family-wise level (Mitsuba's render tests use the same).
+OUTLIER_ALPHA = MITSUBA_ALPHA
+
+
+def variance_floor(value) -> np.ndarray:
+    """Per element, the variance float32 round-off alone gives an estimate of ``value``:
+    (`VARIANCE_FLOOR_ULPS` float32 ulps of \\|value\\| + `VARIANCE_FLOOR_ABS`)^2 (float64)."""
+    sigma = VARIANCE_FLOOR_ULPS * float(np.finfo(np.float32).eps) * \
+        np.abs(np.asarray(value, dtype=np.float64)) + VARIANCE_FLOOR_ABS
+    return sigma * sigma
+
+
+@dataclass(frozen=True)
+class MonteCarloComparison:
+    """`compare_estimates` of two Monte Carlo images.
+
+    outliers: (h, w) bool, the pixels whose Welch test fails at the Sidak level;
+    outlier_fraction: their share of the pixels; threshold: the Sidak level as a two-sided
+    critical \\|z\\| (Welch's critical \\|t\\| is above it by the degrees of freedom);
+    pooled_z: (channels,) sum of the differences over the other pixels divided by the square
+    root of the sum of both (floored) variances, per channel."""
+
+    outliers: np.ndarray
+    outlier_fraction: float
+    threshold: float
+    pooled_z: np.ndarray
+
+
+def compare_estimates(a, b, a_variance, b_variance, a_samples: int | None = None,
+                      b_samples: int | None = None,
+                      alpha: float = OUTLIER_ALPHA) -> MonteCarloComparison:
+    """Are ``a`` and ``b`` ((h, w) or (h, w, c)) estimates of the same image? Their variances
+    are those of the pixel estimates (of the mean, not of one sample), each raised to
+    `variance_floor` of its pixel so that no difference is divided by zero.
+
+    1. Per pixel channel, Welch's t = (a - b) / sqrt(va + vb) with the Welch-Satterthwaite
+       degrees of freedom from the sample counts behind each estimate (``a_samples``,
+       ``b_samples``: samples per pixel; None: many, a z-test); a pixel whose largest \\|t\\|
+       has a two-sided p below the Sidak level 1 - (1 - alpha)^(1/N) over the N pixel channels
+       is an outlier.
+    2. Per channel, the pooled z over the remaining pixels: sum(a - b) / sqrt(sum(va + vb)).
+       A bias of every pixel by a fraction f of the image's mean is seen at about
+       f * mean * sqrt(pixels) / sigma standard errors, where one pixel's bias is lost in its
+       noise.
+
+    Isolated pixels that differ for a reason outside the estimator (a primary ray exactly
+    through a crease between two walls, which a CPU of another vector width sends into the
+    other wall) are outliers and leave the pooled test alone."""
+    from scipy.special import ndtri
+    from scipy.stats import t as student_t
+
+    x, y, _ = _pair(a, b)
+    x, y = x.astype(np.float64), y.astype(np.float64)
+    variances = []
+    for name, v, image in (("a_variance", a_variance, x), ("b_variance", b_variance, y)):
+        if v is None:
+            v = np.zeros_like(image)
+        v = _as_image(name, v).astype(np.float64)
+        if v.shape != x.shape:
+            raise MetricError(f"{name} {v.shape} does not match the image {x.shape}")
+        if np.any(v < 0):
+            raise MetricError(f"{name}: negative variance")
+        variances.append(np.maximum(v, variance_floor(image)))
+    va, vb = variances
+    total = va + vb
+    diff = x - y
+    t_value = np.abs(diff) / np.sqrt(total)
+    per_test = 1.0 - (1.0 - alpha) ** (1.0 / x.size)
+    threshold = float(-ndtri(per_test / 2.0))
+    if a_samples is None and b_samples is None:
+        outlier = t_value > threshold
+    else:
+        # Welch-Satterthwaite: each variance was estimated from n - 1 degrees of freedom.
+        dof_a = max((a_samples or 2**30) - 1, 1)
+        dof_b = max((b_samples or 2**30) - 1, 1)
+        dof = total ** 2 / (va ** 2 / dof_a + vb ** 2 / dof_b)
+        outlier = 2.0 * student_t.sf(t_value, dof) < per_test
+    if outlier.ndim == 3:
+        outlier = outlier.any(axis=2)
+    keep = ~outlier
+    if x.ndim == 2:
+        diff, total = diff[..., None], total[..., None]
+    pooled = diff[keep].sum(axis=0) / np.sqrt(total[keep].sum(axis=0)) if keep.any() \
+        else np.zeros(diff.shape[2])
+    return MonteCarloComparison(outlier, float(outlier.mean()), threshold,
+                                np.atleast_1d(pooled))

@@ -1,13 +1,16 @@
-"""`gipipe gate`: every exit code, the rules file, --update, and the EXR image gates."""
+"""`gipipe gate`: the retired CSV gate's message, the rules file, the CSV reader's errors, and
+the EXR image gates (the folder gate: tests/test_gate_folder.py)."""
 from __future__ import annotations
+
+import re
 
 import numpy as np
 import pytest
 
 import gipipe  # noqa: F401
 from gipipe.cli import main
-from gipipe.gate import Rules, compare, load_rules
-from gipipe.io.csv import COLUMNS, read_metrics, write_metrics
+from gipipe.gate import RulesError, load_image_rules
+from gipipe.io.csv import COLUMNS, MetricsFileError, read_metrics, write_metrics
 from gipipe.io.exr import write_layers
 
 
@@ -24,26 +27,8 @@ BASELINE = [_row("mse", 0.01), _row("psnr", 20.0), _row("ssim", 0.9), _row("mse"
                                                                            region="edges")]
 
 
-@pytest.fixture
-def files(tmp_path):
-    base = tmp_path / "baseline.csv"
-    write_metrics(base, BASELINE)
-
-    def run(rows, name="metrics.csv"):
-        path = tmp_path / name
-        write_metrics(path, rows)
-        return path
-
-    return base, run
-
-
 def _gate(*args):
     return main(["gate", *map(str, args)])
-
-
-def test_identical_run_passes(files):
-    base, run = files
-    assert _gate(run(BASELINE), "--baseline", base) == 0
 
 
 def test_csv_round_trips_values_exactly(tmp_path):
@@ -54,131 +39,67 @@ def test_csv_round_trips_values_exactly(tmp_path):
     assert back[0]["resolved"] is True and back[0]["width"] == 32
 
 
-@pytest.mark.parametrize("metric, value", [("mse", 0.011), ("psnr", 19.0), ("ssim", 0.8)])
-def test_worse_error_or_lower_psnr_ssim_is_a_regression(files, metric, value, capsys):
-    base, run = files
-    rows = [dict(r) for r in BASELINE]
-    next(r for r in rows if r["metric"] == metric and r["region"] == "all")["value"] = value
-    assert _gate(run(rows), "--baseline", base) == 1
-    assert "regression" in capsys.readouterr().out
-
-
-def test_better_values_are_improvements_and_pass(files, capsys):
-    base, run = files
-    rows = [dict(r) for r in BASELINE]
-    rows[0]["value"] = 0.005            # mse halves
-    rows[1]["value"] = 25.0             # psnr rises
-    assert _gate(run(rows), "--baseline", base) == 0
-    out = capsys.readouterr().out
-    assert "improvement" in out and "PASS" in out
-
-
-def test_changes_within_tolerance_pass(files):
-    base, run = files
-    rows = [dict(r) for r in BASELINE]
-    rows[0]["value"] = 0.01 * 1.015     # inside the default 2 % relative tolerance
-    assert _gate(run(rows), "--baseline", base) == 0
-
-
-def test_missing_row_and_non_finite_values_fail(files):
-    base, run = files
-    assert _gate(run(BASELINE[1:]), "--baseline", base) == 1
-    for bad in (float("nan"), float("inf")):
-        rows = [dict(r) for r in BASELINE]
-        rows[2]["value"] = bad
-        assert _gate(run(rows), "--baseline", base) == 1
-
-
-def test_new_rows_do_not_fail(files):
-    base, run = files
-    assert _gate(run(BASELINE + [_row("mse", 5.0, backend="gtao")]), "--baseline", base) == 0
-
-
-def test_unreadable_or_malformed_input_exits_2(files, tmp_path, capsys):
-    base, run = files
-    good = run(BASELINE)
-    assert _gate(tmp_path / "absent.csv", "--baseline", base) == 2
+def test_unreadable_or_malformed_csv_is_one_error_naming_the_file(tmp_path):
     garbage = tmp_path / "garbage.csv"
     garbage.write_bytes(b"\x00\xff\xfe binary")
-    assert _gate(garbage, "--baseline", base) == 2
     unknown = tmp_path / "unknown.csv"
     unknown.write_text(",".join(COLUMNS) + ",colour\n")
-    assert _gate(unknown, "--baseline", base) == 2
-    assert "unknown column(s) colour" in capsys.readouterr().err
+    good = write_metrics(tmp_path / "good.csv", BASELINE)
     text = good.read_text().splitlines()
     bad_value = tmp_path / "bad_value.csv"
     bad_value.write_text("\n".join(text[:1] + [text[1].replace("0.01,", "lots,", 1)]) + "\n")
-    assert _gate(bad_value, "--baseline", base) == 2
-    assert _gate(good, "--baseline", tmp_path / "absent.csv") == 2
+    for path, words in ((tmp_path / "absent.csv", "cannot read"), (garbage, "garbage.csv"),
+                        (unknown, "unknown column(s) colour"), (bad_value, "bad_value.csv")):
+        with pytest.raises(MetricsFileError, match=re.escape(words)):
+            read_metrics(path)
+
+
+def test_the_csv_gate_is_retired_with_a_pointer_to_the_folder_gate(tmp_path, cli):
+    """Any CSV run, readable or not, exits 2 with one line naming the file and the command to
+    use instead, before reading anything."""
+    base, run = tmp_path / "base.csv", tmp_path / "run.csv"
+    write_metrics(base, BASELINE)
+    write_metrics(run, BASELINE)
+    for args in ((run, "--baseline", base), (run, "--baseline", base, "--update"),
+                 (tmp_path / "absent.csv", "--baseline", base)):
+        code, out, err = cli("gate", *args)
+        assert code == 2 and len(err.strip().splitlines()) == 1, err
+        assert "retired" in err and "gipipe gate OUT_DIR --baseline BASELINE_DIR" in err
+        assert str(args[0]) in err
+    assert read_metrics(base) == read_metrics(run)   # --update wrote nothing
+    code, _, err = cli("gate", tmp_path / "run.txt", "--baseline", base)
+    assert code == 2 and "not a score folder" in err
 
 
 @pytest.mark.parametrize("text", [
-    "[default]\nrel = -1\n",
-    "[default]\nrelative = 0.1\n",
-    "[metrics.psnr]\ndirection = 'sideways'\n",
+    "[images]\nrel = -1\n",
+    "[images]\nrelative = 0.1\n",
+    "[images.backends.ssao]\nabs = 'big'\n",
+    "[default]\nrel = 0.02\n",
     "[thresholds]\nx = 1\n",
     "this is not toml ][",
 ])
-def test_bad_rules_exit_2(files, tmp_path, text):
-    base, run = files
+def test_bad_rules_are_rules_errors(tmp_path, text):
     rules = tmp_path / "rules.toml"
     rules.write_text(text)
-    assert _gate(run(BASELINE), "--baseline", base, "--rules", rules) == 2
+    with pytest.raises(RulesError, match="rules.toml"):
+        load_image_rules(rules)
 
 
-def test_rules_loosen_and_tighten(files, tmp_path):
-    base, run = files
-    rows = [dict(r) for r in BASELINE]
-    rows[1]["value"] = 19.0             # psnr 1 dB worse
+def test_rules_set_the_tolerance_per_backend(tmp_path):
     rules = tmp_path / "rules.toml"
-    rules.write_text("[metrics.psnr]\nrel = 0\nabs = 1.5\n")
-    assert _gate(run(rows), "--baseline", base, "--rules", rules) == 0
-    rules.write_text("[default]\nrel = 0\nabs = 0\n[metrics.'ps*']\nabs = 0.5\n")
-    assert _gate(run(rows), "--baseline", base, "--rules", rules) == 1
+    rules.write_text("[images]\nrel = 0.5\n[images.backends.ssao]\nabs = 2\n")
+    loaded = load_image_rules(rules)
+    assert loaded.tolerance("gtao", 1.0) == 0.5 + 1e-7
+    assert loaded.tolerance("ssao", 1.0) == 2 + 0.5
+    assert load_image_rules(None).tolerance("gtao", 1.0) == 0.01 + 1e-7
 
 
-def test_rules_pattern_and_direction():
-    rules = Rules(metrics={})
-    assert not rules.for_metric("mse").higher_is_better("mse")
-    assert rules.for_metric("psnr").higher_is_better("psnr")
+def test_the_ci_rules_file_loads():
+    from pathlib import Path
 
-
-def test_rule_precedence(tmp_path):
-    path = tmp_path / "r.toml"
-    path.write_text("[default]\nrel = 0.5\n[metrics.'flip_*']\nabs = 1\n[metrics.flip_hdr]\n"
-                    "abs = 2\n")
-    rules = load_rules(path)
-    assert rules.for_metric("flip_hdr").abs == 2
-    assert rules.for_metric("flip_ldr_q1").abs == 1 and rules.for_metric("flip_ldr_q1").rel == 0.5
-    assert rules.for_metric("mse").rel == 0.5
-
-
-def test_update_rewrites_the_baseline(files):
-    base, run = files
-    rows = [dict(r) for r in BASELINE]
-    rows[0]["value"] = 0.5
-    worse = run(rows)
-    assert _gate(worse, "--baseline", base) == 1
-    assert _gate(worse, "--baseline", base, "--update") == 0
-    assert _gate(worse, "--baseline", base) == 0
-    assert [r["value"] for r in read_metrics(base)] == [r["value"] for r in read_metrics(worse)]
-    fresh = base.parent / "fresh.csv"
-    assert _gate(worse, "--baseline", fresh, "--update") == 0 and fresh.exists()
-
-
-def test_update_refuses_non_finite_runs(files):
-    base, run = files
-    rows = [dict(r) for r in BASELINE]
-    rows[0]["value"] = float("nan")
-    before = base.read_text()
-    assert _gate(run(rows), "--baseline", base, "--update") == 1
-    assert base.read_text() == before
-
-
-def test_compare_statuses():
-    report = compare([_row("mse", 0.5)], [_row("mse", 0.01), _row("psnr", 3.0)])
-    assert {f.key[-1]: f.status for f in report.findings} == {"mse": "regression",
-                                                              "psnr": "missing"}
+    path = Path(__file__).resolve().parents[1] / "baselines" / "ci-rules.toml"
+    assert load_image_rules(path).rel == 0.01
 
 
 def test_image_gates_on_exr_files(tmp_path):
@@ -201,12 +122,3 @@ def test_image_gates_on_exr_files(tmp_path):
     assert _gate(paths["a"], "--baseline", paths["a"], "--image-test", "blender") == 0
     assert _gate(paths["c"], "--baseline", paths["a"], "--image-test", "blender") == 1
     assert _gate(paths["a"], "--baseline", paths["a"], "--image-test", "psychic") == 2
-
-
-def test_a_non_finite_baseline_is_bad_input(files, tmp_path):
-    base, run = files
-    rows = [dict(r) for r in BASELINE]
-    rows[0]["value"] = float("nan")
-    broken = tmp_path / "broken_baseline.csv"
-    write_metrics(broken, rows)
-    assert _gate(run(BASELINE), "--baseline", broken) == 2

@@ -187,16 +187,21 @@ def test_non_finite_values_user_data_forces_are_counted_in_timings_json(tmp_path
 
 
 def test_gate_fails_a_reference_with_non_finite_values(tmp_path, cli):
-    from gipipe.gate import compare
+    """A score whose metrics.csv says its reference zeroed NaN/Inf values fails the folder gate
+    (``biased-reference``), whatever its images: nothing scored against it holds. (Scoring a
+    stage whose squared samples overflow, as above, fails in the metrics: the zeroed pixels'
+    error overflows float32 too; so the run here is the table such a score writes.)"""
+    from gipipe.gate import gate_folder, write_folder_baseline
     from gipipe.io.csv import write_metrics
 
-    row = {"stage": "s", "backend": "gtao", "preset": "default", "aov": "ao", "region": "all",
-           "metric": "mse", "value": 0.01, "reference_non_finite": 0}
-    assert compare([row], [row]).passed
-    biased = dict(row, reference_non_finite=3)
-    report = compare([biased], [row])
-    assert [f.status for f in report.findings if f.fails] == ["biased-reference"]
-    write_metrics(tmp_path / "base.csv", [row])
-    write_metrics(tmp_path / "run.csv", [biased])
-    code, out, _ = cli("gate", tmp_path / "run.csv", "--baseline", tmp_path / "base.csv")
+    row = {"stage": "hot", "backend": "reference-noise", "preset": "default", "aov": "beauty",
+           "region": "all", "metric": "mse", "value": 0.01, "reference_non_finite": 0}
+    write_metrics(tmp_path / "run" / "metrics.csv", [row])
+    baseline = write_folder_baseline(tmp_path / "run", tmp_path / "baseline")
+    assert gate_folder(tmp_path / "run", baseline).passed
+    write_metrics(tmp_path / "run" / "metrics.csv", [dict(row, reference_non_finite=3)])
+    failing = [f for f in gate_folder(tmp_path / "run", baseline).findings if f.fails]
+    assert [(f.status, f.key[0], f.key[3], f.value) for f in failing] == [
+        ("biased-reference", "hot", "beauty", 3.0)]
+    code, out, _ = cli("gate", tmp_path / "run", "--baseline", baseline)
     assert code == 1 and "biased-reference" in out

@@ -1,5 +1,6 @@
 """`gipipe gate --junit/--summary`, the commands of docs/ci.md run as written (minus the CI
-service: checkout, cache and upload steps), and `gipipe.read_metrics`."""
+service: checkout, cache and upload steps; with a first run that has no baseline, a seed change
+that must pass and a changed approximation that must fail), and `gipipe.read_metrics`."""
 from __future__ import annotations
 
 import os
@@ -16,7 +17,7 @@ import gipipe
 from gipipe.backends.registry import available_backends
 from gipipe.ci_outputs import write_junit, write_summary
 from gipipe.errors import GipipeError
-from gipipe.gate import compare
+from gipipe.gate import Finding, GateReport
 from gipipe.io.csv import read_metrics, write_metrics
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -30,58 +31,61 @@ def _row(metric="mse", value=0.01, backend="ssao", aov="ao", region="all", stage
             "reference_rel_stderr": 0.01, "gipipe_version": "0.1.0", "resolved": True}
 
 
+# Rows of a metrics CSV, for `gipipe.read_metrics`.
 BASELINE = [_row("mse", 0.01), _row("psnr", 20.0), _row("mse", 0.02, region="edges"),
             _row("mse", 0.5, backend="gtao"), _row("mse", 0.3, aov="direct")]
 
 
-def test_junit_has_one_case_per_stage_backend_aov_and_names_failing_rows(tmp_path):
-    run = [_row("mse", 0.013), _row("psnr", 20.0), _row("mse", 0.02, region="edges"),
-           _row("mse", 0.2, backend="gtao"),  # improvement
-           _row("mse", 0.1, aov="beauty")]    # new; ssao/direct is missing
-    report = compare(run, BASELINE)
-    suite = ET.parse(write_junit(tmp_path / "junit.xml", report)).getroot()
+def _finding(status="pass", backend="ssao", aov="ao", metric="mse_delta", baseline=0.01,
+             value=0.01, tolerance=1e-4, z=0.5, stage="cornell_box", region="surfaces"):
+    return Finding((stage, backend, "default", aov, region, metric), status, baseline, value,
+                   tolerance, z)
+
+
+# What `gate_folder` reports: one regression, one improvement (both fail), a missing job, and
+# passing tests of the reference.
+REPORT = GateReport([
+    _finding("regression", value=0.013, z=9.5),
+    _finding("pass", aov="beauty", baseline=0.002, value=0.002, z=0.0),
+    _finding("improvement", backend="gtao", baseline=0.5, value=0.2, tolerance=0.005, z=-40.0),
+    _finding("missing", aov="direct", baseline=None, value=None, tolerance=None, z=None),
+    _finding("pass", backend="reference", aov="ao", region="all", metric="pooled_z",
+             baseline=0.0, value=1.2, tolerance=3.6, z=1.2),
+])
+
+
+def test_junit_has_one_case_per_stage_backend_aov_and_names_failing_tests(tmp_path):
+    suite = ET.parse(write_junit(tmp_path / "junit.xml", REPORT)).getroot()
     cases = {(c.get("classname"), c.get("name")): c for c in suite.iter("testcase")}
     assert set(cases) == {("cornell_box", "ssao/default ao"), ("cornell_box", "gtao/default ao"),
                           ("cornell_box", "ssao/default direct"),
-                          ("cornell_box", "ssao/default beauty")}
-    assert (suite.get("tests"), suite.get("failures"), suite.get("skipped")) == ("4", "2", "1")
+                          ("cornell_box", "ssao/default beauty"),
+                          ("cornell_box", "reference/default ao")}
+    assert (suite.get("tests"), suite.get("failures"), suite.get("skipped")) == ("5", "3", "0")
     failure = cases[("cornell_box", "ssao/default ao")].find("failure")
-    tolerance = 1e-6 + 0.02 * 0.01
-    assert failure.get("message") == (f"1 of 3 rows fail: all/mse regression: run 0.013, "
-                                       f"baseline 0.01, tolerance {tolerance:.6g}")
+    assert failure.get("message") == ("1 of 1 rows fail: surfaces/mse_delta regression: run "
+                                       "0.013, baseline 0.01, tolerance 0.0001 (z 9.5)")
     assert "missing" in cases[("cornell_box", "ssao/default direct")].find("failure").get("message")
-    assert cases[("cornell_box", "gtao/default ao")].find("failure") is None
-    assert "improvement" in cases[("cornell_box", "gtao/default ao")].find("system-out").text
-    assert cases[("cornell_box", "ssao/default beauty")].find("skipped") is not None
+    assert "improvement" in cases[("cornell_box", "gtao/default ao")].find("failure").get(
+        "message")
+    for passing in ("ssao/default beauty", "reference/default ao"):
+        assert cases[("cornell_box", passing)].find("failure") is None
 
 
-def test_summary_tables_regressions_and_improvements_with_report_links(tmp_path):
-    report = compare([_row("mse", 0.013), _row("psnr", 20.0), _row("mse", 0.02, region="edges"),
-                      _row("mse", 0.2, backend="gtao"), _row("mse", 0.3, aov="direct")], BASELINE)
-    text = write_summary(tmp_path / "s.md", report, "run.csv", "base.csv",
+def test_summary_tables_what_failed_with_report_links(tmp_path):
+    text = write_summary(tmp_path / "s.md", REPORT, "out/ci", "baselines/ci",
                          "https://ci.example/report.html").read_text()
     assert text.startswith("## gipipe gate: FAIL\n")
     rows = [line for line in text.splitlines() if line.startswith("| ")
             and not line.startswith("| status")]
-    assert len(rows) == 2
+    assert len(rows) == 3
     assert rows[0].startswith("| **regression** | [cornell_box](https://ci.example/report.html"
-                              "#stage-cornell_box) | ssao/default | ao | all | mse | 0.01 | 0.013 "
-                              "| +30.0 % |")
-    assert rows[1].startswith("| improvement |") and "gtao/default" in rows[1]
-    passing = compare(BASELINE, BASELINE)
-    text = write_summary(tmp_path / "p.md", passing, "run.csv", "base.csv").read_text()
+                              "#stage-cornell_box) | ssao/default | ao | surfaces | mse_delta "
+                              "| 0.01 | 0.013 | +30.0 % |")
+    assert rows[1].startswith("| **missing** |") and rows[2].startswith("| **improvement** |")
+    passing = GateReport([f for f in REPORT.findings if f.status == "pass"])
+    text = write_summary(tmp_path / "p.md", passing, "out/ci", "baselines/ci").read_text()
     assert text.startswith("## gipipe gate: PASS") and "No regressions" in text
-
-
-def test_gate_cli_writes_both_files_and_keeps_its_exit_code(tmp_path, cli):
-    base, run = tmp_path / "base.csv", tmp_path / "run.csv"
-    write_metrics(base, BASELINE)
-    write_metrics(run, BASELINE[:-1])
-    code, _, _ = cli("gate", run, "--baseline", base, "--junit", tmp_path / "j.xml",
-                     "--summary", tmp_path / "s.md")
-    assert code == 1
-    assert ET.parse(tmp_path / "j.xml").getroot().get("failures") == "1"
-    assert "**missing**" in (tmp_path / "s.md").read_text()
 
 
 def test_junit_with_the_image_test_is_a_one_line_error(tmp_path, cli):
@@ -101,8 +105,9 @@ def _doc_blocks(language: str) -> list[str]:
 
 def _shell(commands: str, cwd: Path, env: dict) -> subprocess.CompletedProcess:
     """Run commands as CI services do (bash, stop at the first failure), with `gipipe` this
-    checkout's gipipe under this interpreter."""
-    prelude = f'gipipe() {{ "{sys.executable}" -m gipipe "$@"; }}\n'
+    checkout's gipipe under this interpreter, and `python` this interpreter."""
+    prelude = (f'gipipe() {{ "{sys.executable}" -m gipipe "$@"; }}\n'
+               f'python() {{ "{sys.executable}" "$@"; }}\n')
     return subprocess.run(["bash", "-eo", "pipefail", "-c", prelude + commands], cwd=cwd,
                           env=env, capture_output=True, text=True, timeout=600)
 
@@ -126,28 +131,46 @@ def test_the_ci_page_commands_work_as_written(tmp_path):
            "ci", "GIT_AUTHOR_EMAIL": "ci@example", "GIT_COMMITTER_EMAIL": "ci@example",
            "GIPIPE_CACHE": str(project / ".gipipe-cache")}
     _check(subprocess.run(["git", "init", "-q"], cwd=project))
+    job = github["jobs"]["score"]
+    steps = {s["name"]: s for s in job["steps"] if "run" in s and s["name"] != "Install gipipe"}
+    assert list(steps) == ["gipipe version", "Score", "Report", "Gate", "Job summary"]
+    workspace = {"github.workspace": str(project)}
+    gh_env = {**env, "GITHUB_SERVER_URL": "https://github.example", "GITHUB_REPOSITORY": "org/x",
+              "GITHUB_RUN_ID": "7", "GITHUB_STEP_SUMMARY": str(tmp_path / "step_summary.md"),
+              "GITHUB_OUTPUT": str(tmp_path / "github_output")}
+    for key, value in job["env"].items():
+        gh_env[key] = re.sub(r"\$\{\{\s*([\w.]+)\s*\}\}", lambda m: workspace[m.group(1)], value)
+
+    def run_step(name: str, code: int = 0, replace: tuple[str, str] | None = None):
+        command = steps[name]["run"]
+        assert "${{" not in command, command  # expressions would need the service
+        if replace:
+            assert replace[0] in command
+            command = command.replace(*replace)
+        done = _shell(command, project, gh_env)
+        _check(done, code)
+        return done
+
+    # 0. The first run, before a baseline exists: the gate says how to make one (exit 2).
+    for name in ("Score", "Report"):
+        run_step(name)
+    err = run_step("Gate", code=2).stderr.strip()
+    assert len(err.splitlines()) == 1 and "not a gate baseline" in err and "--update" in err
 
     # 1. The baseline, created (and later changed) on purpose, in its own commit.
-    _check(_shell(update_baseline.replace("<the change>", "first numbers"), project, env))
-    baseline = read_metrics(project / "baselines" / "gipipe.csv")
-    assert baseline
-    log = subprocess.run(["git", "log", "--oneline", "--", "baselines/gipipe.csv"], cwd=project,
+    shutil.rmtree(project / "out")
+    _check(_shell(update_baseline.replace("<the change>", "first images"), project, env))
+    assert (project / "baselines" / "gipipe" / "baseline.json").is_file()
+    log = subprocess.run(["git", "log", "--oneline", "--", "baselines/gipipe"], cwd=project,
                          capture_output=True, text=True).stdout
     assert "gipipe baseline" in log
 
     # 2. The GitHub job on a fresh checkout: every `run` step but the install.
-    job = github["jobs"]["score"]
-    steps = [s for s in job["steps"] if "run" in s and s.get("name") != "Install gipipe"]
-    assert [s["name"] for s in steps] == ["Score", "Report", "Gate", "Job summary"]
-    workspace = {"github.workspace": str(project)}
-    gh_env = {**env, "GITHUB_SERVER_URL": "https://github.example", "GITHUB_REPOSITORY": "org/x",
-              "GITHUB_RUN_ID": "7", "GITHUB_STEP_SUMMARY": str(tmp_path / "step_summary.md")}
-    for key, value in job["env"].items():
-        gh_env[key] = re.sub(r"\$\{\{\s*([\w.]+)\s*\}\}", lambda m: workspace[m.group(1)], value)
-    for step in steps:
-        assert "${{" not in step["run"], step  # expressions would need the service
-        _check(_shell(step["run"], project, gh_env))
-    _check_outputs(project, baseline, "https://github.example/org/x/actions/runs/7")
+    shutil.rmtree(project / "out")
+    for name in steps:
+        run_step(name)
+    assert (tmp_path / "github_output").read_text() == f"version={gipipe.__version__}\n"
+    _check_outputs(project, "https://github.example/org/x/actions/runs/7")
     assert (tmp_path / "step_summary.md").read_text().startswith("## gipipe gate: PASS")
     upload = next(s for s in job["steps"] if s.get("uses", "").startswith("actions/upload"))
     for path in upload["with"]["path"].split():
@@ -155,35 +178,49 @@ def test_the_ci_page_commands_work_as_written(tmp_path):
     cache = next(s for s in job["steps"] if s.get("uses", "").startswith("actions/cache"))
     assert (project / cache["with"]["path"]).is_dir()
     assert Path(gh_env["GIPIPE_CACHE"]) == project / cache["with"]["path"]
+    # The cache key names the installed gipipe version and the stages.
+    assert "steps.gipipe.outputs.version" in cache["with"]["key"]
+    assert "hashFiles('scenes/**')" in cache["with"]["key"]
 
-    # A regression fails the gate step, and the files still say which row.
-    worse = [dict(r) for r in baseline]
-    target = next(r for r in worse if r["metric"] == "mse" and r["region"] == "all")
-    target["value"] = target["value"] * 0.5
-    write_metrics(project / "baselines" / "gipipe.csv", worse)
-    _check(_shell(steps[2]["run"], project, gh_env), code=1)
+    # 3. Another seed: a new Monte Carlo estimate of the reference, which must pass.
+    shutil.rmtree(project / "out")
+    run_step("Score", replace=("--seed 0", "--seed 1"))
+    run_step("Gate")
+
+    # 4. A changed approximation fails the gate step, and the files still say which one: the
+    # baseline's ssao images are replaced by gtao's (as if ssao had changed).
+    ssao = project / "baselines" / "gipipe" / "wall_foot" / "ssao" / "default.exr"
+    shutil.copy(ssao.parent.parent / "gtao" / "default.exr", ssao)
+    run_step("Gate", code=1)
     failure = ET.parse(project / "out/ci/junit.xml").getroot().find(".//failure")
-    assert "all/mse regression" in failure.get("message")
-    write_metrics(project / "baselines" / "gipipe.csv", baseline)
+    assert "surfaces/mse_delta" in failure.get("message")
+    _check(subprocess.run(["git", "checkout", "-q", "--", "baselines"], cwd=project))
 
-    # 3. The GitLab job on a fresh checkout: its `script` (before_script installs).
+    # 5. The GitLab job on a fresh checkout: its `script` (before_script installs).
     shutil.rmtree(project / "out")
     job = gitlab["gipipe"]
+    assert "$GIPIPE_REF" in job["cache"]["key"]["prefix"]
+    assert job["cache"]["key"]["files"] == ["scenes/"]
+    assert "$GIPIPE_REF" in " ".join(job["before_script"])
     gl_env = {**env, "CI_PROJECT_DIR": str(project), "CI_JOB_URL": "https://gitlab.example/j/9"}
     variables = "".join(f'export {k}="{v}"\n' for k, v in job["variables"].items())
     _check(_shell(variables + "\n".join(job["script"]), project, gl_env))
-    _check_outputs(project, baseline, "https://gitlab.example/j/9/artifacts/file/out/ci/report.html")
+    _check_outputs(project, "https://gitlab.example/j/9/artifacts/file/out/ci/report.html")
     assert (project / job["artifacts"]["reports"]["junit"]).is_file()
     for path in job["artifacts"]["paths"] + job["cache"]["paths"]:
         assert (project / path).exists(), path
 
 
-def _check_outputs(project: Path, baseline: list[dict], report_url: str) -> None:
+def _check_outputs(project: Path, report_url: str) -> None:
+    import json
+
     out = project / "out" / "ci"
     assert (out / "report.html").is_file()
     suite = ET.parse(out / "junit.xml").getroot()
-    groups = {(r["stage"], r["backend"], r["preset"], r["aov"]) for r in baseline}
-    assert int(suite.get("tests")) == len(groups) and suite.get("failures") == "0"
+    jobs = json.loads((project / "baselines" / "gipipe" / "baseline.json").read_text())["jobs"]
+    assert jobs == {"wall_foot": [["gtao", "default"], ["ssao", "default"]]}
+    # One case per (stage, backend, preset, AOV): gtao, ssao and the reference, AO each.
+    assert int(suite.get("tests")) == 3 and suite.get("failures") == "0"
     summary = (out / "summary.md").read_text()
     assert summary.startswith("## gipipe gate: PASS") and report_url in summary
 
