@@ -48,12 +48,15 @@ test: setup
 	$(PY) -m pytest -q
 	@$(MAKE) --no-print-directory gate
 
-# The gate tests what changed: a fresh score of two built-in stages at 32x32 (own output and
-# reference cache, nothing reused), its images against baselines/ci/ (docs/scoring.md, "The
-# gate"). SEED=N changes every Monte Carlo seed (`make gate SEED=3` must pass as well).
+# The gate tests what changed: a fresh score of two built-in stages (own output and reference
+# cache, nothing reused), its images against baselines/ci/ (docs/scoring.md, "The gate").
+# SEED=N changes every Monte Carlo seed (`make gate SEED=3` must pass as well, on any CPU).
+# 64x64 at 1024 spp: the smallest size at which the reference's pooled test sees one bounce
+# fewer with another seed too (99 % power; 77 % at 64x64 / 512 spp, 2 % at 32x32 / 256 spp),
+# for about half a minute more than 32x32 / 256 spp and a 0.7 MB baseline (docs/scoring.md).
 SEED     ?= 0
 CI_SCORE  = GIPIPE_CACHE=$(OUT)/ci/cache $(GIPIPE) score stages/wall_foot.usda \
-	stages/cornell_box.usda --resolution 32x32 --spp 256 --seed $(SEED) --out $(OUT)/ci
+	stages/cornell_box.usda --resolution 64x64 --spp 1024 --seed $(SEED) --out $(OUT)/ci
 gate: setup
 	rm -rf $(OUT)/ci
 	$(CI_SCORE)

@@ -192,6 +192,65 @@ def test_mitsuba_gate_zero_variance_needs_equality():
         M.mitsuba_gate(y, y, -np.ones_like(y))
 
 
+def test_compare_estimates_passes_independent_estimates_at_every_seed():
+    """Over 20 seeds of two independent 64-spp estimates, no pixel is an outlier in more than
+    one seed (family-wise level 1 %) and the pooled z stays within 3.5."""
+    outliers, pooled = [], []
+    for seed in range(20):
+        rng = np.random.default_rng(seed)
+        truth = rng.uniform(0.2, 1.0, (24, 24, 3))
+        a, var_a = _monte_carlo(truth, 64, rng)
+        b, var_b = _monte_carlo(truth, 64, rng)
+        result = M.compare_estimates(a, b, var_a, var_b, 64, 64)
+        outliers.append(result.outlier_fraction)
+        pooled.append(np.max(np.abs(result.pooled_z)))
+    assert sum(f > 0 for f in outliers) <= 1 and max(outliers) <= 1 / 576, outliers
+    assert max(pooled) < 3.5, pooled
+
+
+def test_compare_estimates_of_a_constant_emitter_differing_by_round_off_is_finite():
+    """Pixel-centre sampling gives an emitter's pixel the variance 0, and another vector
+    width's float32 sum moves its mean by an ulp or two: no outlier, a small finite z."""
+    le = np.full((8, 8, 3), 17.5, np.float32)
+    moved = np.nextafter(np.nextafter(le, np.float32(np.inf)), np.float32(np.inf))
+    zero = np.zeros_like(le)
+    result = M.compare_estimates(moved, le, zero, zero, 256, 256)
+    assert result.outlier_fraction == 0.0
+    assert np.all(np.isfinite(result.pooled_z)) and np.max(np.abs(result.pooled_z)) < 3
+    # ... while a real change of the light is seen by both tests.
+    brighter = M.compare_estimates(le * np.float32(1.001), le, zero, zero, 256, 256)
+    assert brighter.outlier_fraction == 1.0
+
+
+def test_compare_estimates_isolates_stray_pixels_and_pools_a_small_bias(rng):
+    truth = rng.uniform(0.2, 1.0, (48, 48))
+    a, var_a = _monte_carlo(truth, 256, rng)
+    b, var_b = _monte_carlo(truth, 256, rng)
+    stray = a.copy()
+    stray[np.arange(6), np.arange(6)] = 5.0    # rays through a crease that hit another wall
+    result = M.compare_estimates(stray, b, var_a, var_b, 256, 256)
+    assert result.outliers[np.arange(6), np.arange(6)].all()
+    assert result.outlier_fraction == 6 / 48 ** 2
+    assert abs(result.pooled_z[0]) < 3.5          # the stray pixels left out of the pooled sum
+    # A bias of 1.5 % of every pixel: no pixel on its own, the pooled z far over any threshold.
+    biased = M.compare_estimates(a * 1.015, b, var_a * 1.015 ** 2, var_b, 256, 256)
+    assert biased.outlier_fraction < 0.01 and biased.pooled_z[0] > 6
+
+
+def test_compare_estimates_welch_widens_the_test_at_few_samples(rng):
+    """At 4 samples a pixel's variance is itself a rough estimate: Welch's t (3-6 degrees of
+    freedom) flags fewer pixels than a z-test of the same numbers."""
+    truth = rng.uniform(0.2, 1.0, (40, 40))
+    a, var_a = _monte_carlo(truth, 4, rng)
+    b, var_b = _monte_carlo(truth, 4, rng)
+    welch = M.compare_estimates(a, b, var_a, var_b, 4, 4)
+    z_test = M.compare_estimates(a, b, var_a, var_b)
+    assert welch.outlier_fraction < z_test.outlier_fraction
+    assert welch.outlier_fraction <= 0.0025
+    with pytest.raises(M.MetricError, match="negative variance"):
+        M.compare_estimates(a, b, -var_a, var_b)
+
+
 def test_hdr_flip_survives_black_and_uniform_references():
     # flip-evaluator aborts the process on a black HDR reference unless gipipe steps in.
     black = np.zeros((16, 16, 3))
