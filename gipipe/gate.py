@@ -274,6 +274,10 @@ def _seed(settings_json: str):
         return None
 
 
+def _size(image: np.ndarray) -> str:
+    return f"{image.shape[1]}x{image.shape[0]}" + (f"x{image.shape[2]}" if image.ndim == 3 else "")
+
+
 def _spp(settings_json: str):
     import json
 
@@ -371,6 +375,11 @@ def gate_folder(out, baseline, rules: ImageRules | None = None) -> GateReport:
             if aov not in old_ref:
                 continue
             key = (stage, REFERENCE, preset, aov, "all")
+            if image.shape != old_ref[aov].shape:
+                raise GipipeError(
+                    f"{baseline / safe_name(stage) / REFERENCE_FILE}: {aov} is "
+                    f"{_size(old_ref[aov])}, the run's {_size(image)}: score at the baseline's "
+                    "--resolution, or write a new baseline with --update")
             result = M.compare_estimates(image, old_ref[aov], reference.variances.get(aov),
                                          old_ref.get(f"{aov}_var"), *samples)
             findings.append(Finding(key + ("outlier_fraction",), "pass"

@@ -104,6 +104,18 @@ def test_a_reference_with_one_bounce_fewer_fails(tmp_path):
     assert {f.key[3] for f in failing} <= {"indirect", "beauty"}
 
 
+@needs
+def test_a_run_at_another_resolution_is_one_line_exit_2(wall_baseline, cli):
+    from gipipe.score import ScoreOptions, run_score
+
+    baseline, root = wall_baseline
+    run_score([WALL_FOOT], ScoreOptions(out=root / "small", backends=("gtao",), resolution=(16, 16),
+                                        spp=16, flip=False))
+    code, _, err = cli("gate", root / "small", "--baseline", baseline)
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert "reference.exr: ao is 32x32, the run's 16x16" in err
+
+
 def test_a_missing_or_broken_baseline_is_bad_input(tmp_path, cli):
     (tmp_path / "run").mkdir()
     code, _, err = cli("gate", tmp_path / "run", "--baseline", tmp_path / "nothing")
