@@ -363,7 +363,7 @@ def gate_folder(out, baseline, rules: ImageRules | None = None) -> GateReport:
         try:
             reference = load_reference(out, stage, preset)
         except (OSError, ValueError):   # the run did not score this stage
-            findings.append(Finding((stage, REFERENCE, preset, "*", "all", "image_test"),
+            findings.append(Finding((stage, REFERENCE, preset, "*", "all", "pooled_z"),
                                     "missing", None, None))
             findings += [Finding((stage, b, p, "*", "surfaces", "mse_delta"), "missing", None,
                                  None) for b, p in pairs]
@@ -386,7 +386,7 @@ def gate_folder(out, baseline, rules: ImageRules | None = None) -> GateReport:
                                     if result.outlier_fraction <= REFERENCE_OUTLIER_FRACTION
                                     else "regression", None, result.outlier_fraction,
                                     REFERENCE_OUTLIER_FRACTION))
-            worst = float(np.max(np.abs(result.pooled_z)))
+            worst = float(result.pooled_z[np.argmax(np.abs(result.pooled_z))])   # signed
             tests.append({"key": key + ("pooled_z",), "z": worst, "delta": None,
                           "baseline": 0.0, "value": worst, "count": result.pooled_z.size})
             if same_seed:   # the same random numbers: an extra signal (module doc)

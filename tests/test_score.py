@@ -254,9 +254,11 @@ def test_no_flip_leaves_only_flip_out_and_a_rerun_with_flip_adds_it(scored, tmp_
 
 
 @needs_reference
-def test_score_output_passes_its_own_gate(scored):
+def test_score_output_passes_its_own_gate(scored, tmp_path):
     out, _, _ = scored
-    assert main(["gate", str(out / "metrics.csv"), "--baseline", str(out / "metrics.csv")]) == 0
+    baseline = str(tmp_path / "baseline")
+    assert main(["gate", str(out), "--baseline", baseline, "--update"]) == 0
+    assert main(["gate", str(out), "--baseline", baseline]) == 0
 
 
 @needs_reference
