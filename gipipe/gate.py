@@ -215,10 +215,11 @@ def _scored_jobs(out: Path) -> dict[str, list[tuple[str, str]]]:
     return {stage: sorted(found) for stage, found in jobs.items()}
 
 
-# With the baseline's seed a reference repeats its random numbers, so it is compared as a
-# deterministic image: a pixel channel "moved" when it differs by more than this relative amount
-# (float round-off of another CPU's vector width stays far below; one bounce fewer of eight
-# moves the Cornell box's indirect pixels by ~0.4 % on average).
+# With the baseline's seed a reference repeats its random numbers, so besides the Monte Carlo
+# tests it is compared as a near-deterministic image, an extra signal: a pixel channel "moved"
+# when it differs by more than this relative amount (float round-off of another CPU's vector
+# width stays far below, but for the pixels whose paths branch the other way; one bounce fewer
+# of eight moves the Cornell box's indirect pixels by ~0.4 % on average).
 REFERENCE_REPEAT_REL = 1e-4
 # ... and the repeat fails when more than this fraction of pixel channels moved. Not 0: the
 # LLVM JIT compiles for the host's vector width and ISA, and the lanes' FMA contraction and
