@@ -185,6 +185,38 @@ def animation(stage) -> Animation:
                      tuple(sorted(kinds - set(READ_KINDS))))
 
 
+# What moves a prim's geometry: an animated transform (on it or an ancestor), animated points
+# or topology, animated visibility. Probes and other precomputation bake everything else once.
+DYNAMIC_KINDS = ("transforms", "points", "geometry", "visibility")
+# A prim attribute that marks a prim dynamic whatever its animation (``bool gipipe:dynamic``).
+DYNAMIC_ATTRIBUTE = "gipipe:dynamic"
+
+
+def dynamic_prims(path) -> frozenset[str]:
+    """The paths of the prims of the stage at ``path`` whose geometry moves (`DYNAMIC_KINDS`
+    with more than one time sample) or that author ``gipipe:dynamic = true``; a descendant of
+    one moves with it. `StageError` (one line) when the stage cannot be opened."""
+    from pxr import Usd
+
+    from gipipe.scene.layers import open_stage
+
+    stage = open_stage(path)
+    found = set()
+    for prim in Usd.PrimRange(stage.GetPseudoRoot(), Usd.TraverseInstanceProxies()):
+        if prim.IsPseudoRoot():
+            continue
+        marker = prim.GetAttribute(DYNAMIC_ATTRIBUTE)
+        if marker and marker.HasAuthoredValue() and bool(marker.Get()):
+            found.add(str(prim.GetPath()))
+            continue
+        for attribute in prim.GetAttributes():
+            if attribute.GetNumTimeSamples() > 1 and \
+                    animation_kind(prim, attribute.GetName()) in DYNAMIC_KINDS:
+                found.add(str(prim.GetPath()))
+                break
+    return frozenset(found)
+
+
 def _time_range(stage, path) -> tuple[float, float] | None:
     """(start, end) of the stage's authored time range when it spans more than one time code."""
     if not stage.HasAuthoredTimeCodeRange():

@@ -40,6 +40,8 @@ FAST = {
     "ssao": ("low", {"frames": 1, "warmup": 0}),
     "ssdo": ("low", {"frames": 1, "warmup": 0}),
     "gtao": ("low", {"frames": 1, "warmup": 0}),
+    "probes": ("low", {"rays": 64, "light_samples": 4, "bounces": 2, "frames": 1,
+                       "warmup": 0}),
 }
 # How much occlusion each AO backend must show from a nearby occluder: the ray-traced ones see
 # the ~0.2 the geometry gives; screen-space AO at the "low" preset sees a few percent, which still

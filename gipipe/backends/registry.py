@@ -19,6 +19,7 @@ BUILTIN_BACKENDS: dict[str, str] = {
     "gtao": "gipipe.backends.gl.gtao:GTAOBackend",
     "hbao": "gipipe.backends.gl.hbao:HBAOBackend",
     "bake": "gipipe.backends.mitsuba.bake:BakeBackend",
+    "probes": "gipipe.backends.gl.probes:ProbesBackend",
     "reference": "gipipe.backends.mitsuba.reference:ReferenceBackend",
 }
 

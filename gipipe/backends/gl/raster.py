@@ -800,6 +800,19 @@ def lighting_passes() -> tuple[Pass, Pass]:
                  writes=("direct_light", "ambient")))
 
 
+def direct_radiance(lighting: DirectLighting | None, albedo: np.ndarray,
+                    geometry: np.ndarray) -> np.ndarray:
+    """(h, w, 3) raster's ``direct`` AOV read back from `shade_direct`'s targets: the shadowed
+    direct light plus the dome's ambient times ``albedo`` (h, w, 3) where ``geometry`` (h, w, 1)
+    is set; 0 without lighting (an AO-only plan)."""
+    direct = np.zeros_like(albedo)
+    if lighting is not None:
+        direct = read_texture(lighting.direct)[..., :3]
+        if lighting.ambient is not None:
+            direct = direct + read_texture(lighting.ambient)[..., :3] * albedo * geometry
+    return np.nan_to_num(direct, nan=0.0, posinf=0.0, neginf=0.0)
+
+
 class RasterBackend(Backend):
     """G-buffer + exact direct light + shadow maps (module doc). AOVs direct, emission, beauty."""
 
@@ -872,12 +885,7 @@ class RasterBackend(Backend):
         albedo = gbuffer.read("albedo")[..., :3]
         geometry = gbuffer.read("normal")[..., 3:4] > 0
         emission = gbuffer.read("emission")[..., :3]
-        direct = np.zeros_like(albedo)
-        if lighting is not None:
-            direct = read_texture(lighting.direct)[..., :3]
-            if lighting.ambient is not None:
-                direct = direct + read_texture(lighting.ambient)[..., :3] * albedo * geometry
-        direct = np.nan_to_num(direct, nan=0.0, posinf=0.0, neginf=0.0)
+        direct = direct_radiance(lighting, albedo, geometry)
         if "direct" in aovs:
             result.add("direct", direct)
         if "emission" in aovs:
