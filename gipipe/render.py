@@ -172,7 +172,10 @@ def write_result(result: RenderResult, out: str | Path, stage: str, backend: str
     write_json(folder / "timings.json", {
         "schema": TIMINGS_SCHEMA, "clock": result.clock, "passes_ms": result.timings_ms,
         "total_ms": None if result.cached else result.time_ms, "cached": result.cached,
-        "log": result.log, "non_finite": result.non_finite()})
+        "log": result.log, "non_finite": result.non_finite(),
+        # What the view keeps resident from its precomputation (probes x bytes), when it has one.
+        **({"memory_bytes": int(result.metadata["memory_bytes"])}
+           if "memory_bytes" in result.metadata else {})})
     write_previews(folder, result.images, backend, preset, Path(out) / safe_name(stage))
     return folder
 

@@ -14,6 +14,7 @@ then the grid, validity, dynamic prims (a shot bakes once) and similarity invari
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -314,6 +315,24 @@ def test_a_shot_whose_only_motion_is_a_dynamic_prim_bakes_once(tmp_path):
     assert fields[1]["bake_ms"] == fields[0]["bake_ms"]     # the one-off cost, as first baked
 
 
+def test_timings_json_has_the_one_off_bake_and_the_resident_memory(tmp_path):
+    import json
+
+    from gipipe.render import write_result
+
+    scene = furnace(tmp_path, albedo=0.0)
+    backend = get_backend("probes")
+    result = backend.render(scene, backend.settings_for("default", scene, **FAST), PLAN)
+    timings = json.loads((write_result(result, tmp_path / "out", "furnace")
+                          / "timings.json").read_text())
+    assert {"bake", "gbuffer", "probe_lighting"} <= set(timings["passes_ms"])
+    assert result.bake_ms == timings["passes_ms"]["bake"] > 0
+    assert result.frame_ms == pytest.approx(sum(timings["passes_ms"].values()) - result.bake_ms)
+    r = backend.settings_for("default").depth_resolution
+    per_probe = 2 * 9 * 3 * 4 + r * r * 2 * 4 + 1      # two SH fields, moments, validity
+    assert timings["memory_bytes"] == 27 * per_probe
+
+
 def test_the_bias_and_grid_uniforms_are_one_pure_function():
     from gipipe.backends.gl.probes import NORMAL_BIAS_CELLS, VIEW_BIAS_CELLS, probe_constants
     from gipipe.backends.mitsuba.probes import probe_grid
@@ -383,3 +402,48 @@ def test_a_scaled_stage_with_scaled_spacing_gives_the_same_image(tmp_path, scale
     assert ind1.max() > 0.01
     np.testing.assert_allclose(ind2, ind1, atol=INVARIANCE_RTOL * ind1.max())
     np.testing.assert_allclose(dir2, dir1, atol=DIRECT_INVARIANCE_RTOL * dir1.max())
+
+
+# --------------------------------------------------------------------------------------------
+# Leaks: the two-rooms stage
+# --------------------------------------------------------------------------------------------
+
+TWO_ROOMS = Path(__file__).resolve().parents[1] / "stages" / "two_rooms.usda"
+TWO_ROOMS_SIZE = (48, 36)
+# Measured at 48 x 36, the default grid (8 x 6 x 7) and 256 rays per probe, seeds 0..2: the
+# dark room's mean indirect is 0.0041..0.0043 with visibility none, 0.00028..0.00029 with
+# chebyshev (14.7x..14.9x; the leak is the half cell next to the shared wall); the lit room's
+# squared error against a 256 spp reference (its noise variance subtracted) goes from
+# 1.4e-4..1.6e-4 to 5.4e-5..7.6e-5: the test keeps Chebyshev from paying for the dark room there.
+LEAK_RATIO = 10.0
+LIT_ERROR_GROWTH = 1.2
+
+
+@pytest.mark.skipif(not TWO_ROOMS.is_file(), reason="stages/two_rooms.usda is not built here")
+def test_chebyshev_visibility_stops_the_leak_through_a_thin_wall():
+    """Two closed rooms share a wall 1/20 of the probe spacing thick, one lit. The camera looks
+    straight down at the floors (x < 0 lit, x > 0 dark; the wall is at x = 0)."""
+    scene = load_stage(TWO_ROOMS, resolution=TWO_ROOMS_SIZE)
+    backend = get_backend("probes")
+    plan = EffectPlan(frozenset({"indirect"}), "authored")
+    indirect = {}
+    for visibility in ("none", "chebyshev"):
+        settings = backend.settings_for("default", scene, visibility=visibility, frames=1,
+                                        warmup=0)
+        indirect[visibility] = backend.render(scene, settings, plan).aovs["indirect"].data
+    reference = get_backend("reference")
+    truth = reference.render(scene, reference.settings_for(
+        "default", scene, spp=256, materials="diffuse", cache_dir="off",
+        pixel_sampling="centre"), plan).aovs["indirect"]
+    # Where each pixel centre's ray meets the floor (y = 0): x > 0 is the dark room. The wall is
+    # 0.0253 thick; pixels within a wall thickness of it are neither room.
+    origins, directions = scene.camera.primary_rays()
+    x = origins[..., 0] - origins[..., 1] / directions[..., 1] * directions[..., 0]
+    dark, lit = x > 0.0253, x < -0.0253
+    leak = {v: float(image[dark].mean()) for v, image in indirect.items()}
+    assert leak["none"] > 0                                 # the leak is there to stop
+    assert leak["chebyshev"] * LEAK_RATIO <= leak["none"], leak
+    noise = float(truth.variance[lit].mean())
+    error = {v: float(((image - truth.data)[lit] ** 2).mean()) - noise
+             for v, image in indirect.items()}
+    assert error["chebyshev"] <= LIT_ERROR_GROWTH * error["none"], error
