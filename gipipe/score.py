@@ -308,10 +308,9 @@ def default_backends() -> tuple[str, ...]:
 
 
 def is_monte_carlo(backend) -> bool:
-    """Whether a backend's image is a Monte Carlo estimate (its ``monte_carlo`` flag: the
-    reference, and the bakes drawn in GL: bake, probes), whose seed `--seed` changes; the
-    real-time GL backends are deterministic images."""
-    return bool(getattr(backend, "monte_carlo", False))
+    """Whether a backend's image is a Monte Carlo estimate (the Mitsuba ray tracers: reference,
+    bake), whose seed `--seed` changes; the GL backends are deterministic images."""
+    return type(backend).__module__.startswith("gipipe.backends.mitsuba")
 
 
 def geometry_regions(scene) -> tuple[np.ndarray, np.ndarray] | None:

@@ -37,6 +37,8 @@ FAST = {
     "ssao": ("low", {"frames": 1, "warmup": 0}),
     "ssdo": ("low", {"frames": 1, "warmup": 0}),
     "gtao": ("low", {"frames": 1, "warmup": 0}),
+    "probes": ("low", {"rays": 32, "light_samples": 2, "bounces": 2, "frames": 1,
+                       "warmup": 0}),
 }
 
 

@@ -183,7 +183,9 @@ class ProbesBackend(Backend):
     presets = PRESETS
     effects = frozenset({"direct", "indirect", "emission"})
     shading = "diffuse"      # probes hold irradiance; drawn times albedo / pi (Lambertian)
-    monte_carlo = True
+    # Not a Monte Carlo image: the bake is seeded (its seed is part of what is scored, as a
+    # screen-space kernel's is), the image carries no variance, and its direct light is raster's.
+    monte_carlo = False
     description = ("irradiance probes (SH L2, Mitsuba-baked) with DDGI's visibility, drawn in "
                    "moderngl over raster's direct light")
 
