@@ -252,6 +252,18 @@ def test_the_grid_tiles_the_bounds_at_cell_centres_and_refuses_past_its_cap():
         probe_grid([[0, 0, 0], [4, 2, 0]], 0.0, 4, 8)
 
 
+def test_a_grid_past_its_cap_is_one_line_and_exit_2(cli, tmp_path):
+    root = Path(__file__).resolve().parents[1]
+    code, out, err = cli("render", root / "stages" / "cornell_box.usda", "--backend", "probes",
+                         "--set", "max_probes=8", "--resolution", "8x8", "--out", tmp_path)
+    assert code == 2 and "Traceback" not in err
+    lines = [line for line in err.splitlines() if "max_probes" in line]
+    assert lines == ["gipipe: error: probes: a grid of 8 x 8 x 8 = 512 probes exceeds "
+                     "max_probes=8; raise max_probes or the spacing"]
+    assert not (tmp_path / "cornell_box").exists() or not any(
+        (tmp_path / "cornell_box").rglob("aovs.exr"))
+
+
 def test_octahedral_maps_round_trip():
     from gipipe.backends.mitsuba.probes import octahedral_decode, octahedral_encode
 
