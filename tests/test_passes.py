@@ -20,6 +20,9 @@ from gipipe.scene import load_stage
 
 ROOT = Path(__file__).resolve().parents[1]
 FAST = {"frames": 1, "warmup": 0}   # one frame: which passes run, not how long they take
+# A backend's one-off precomputation kept small (the passes that run do not depend on it): the
+# probes' bake at its high preset is 1728 probes x 1024 rays, 80 s here.
+CHEAP = {"probes": {"rays": 16, "light_samples": 1, "bounces": 1}}
 
 
 def declares_passes(cls) -> bool:
@@ -112,7 +115,7 @@ def test_the_passes_that_run_are_those_the_resolver_picks(name, scene):
         if "ao" in backend.effects and len(backend.effects) > 1:
             cases.append((preset, EffectPlan(frozenset({"ao"}), "authored")))
     for preset, plan in cases:
-        settings = backend.settings_for(preset, scene, **FAST)
+        settings = backend.settings_for(preset, scene, **FAST, **CHEAP.get(name, {}))
         expected = backend.schedule(scene, settings, plan)
         result = backend.render(scene, settings, plan)
         label = f"{name}/{preset} {sorted(plan.requested)}"
