@@ -185,6 +185,31 @@ def animation(stage) -> Animation:
                      tuple(sorted(kinds - set(READ_KINDS))))
 
 
+def animates_shadows(stage) -> bool:
+    """Whether the composed ``stage`` animates anything a shadow map reads (an attribute with
+    more than one time sample, of a kind gipipe reads): a light, the points, geometry or
+    material inputs of anything, or the transform or visibility of a prim with a gprim, a
+    point instancer or a light at or below it. A moving camera alone leaves every shadow map
+    as it was: a renderer may render them once for the whole shot."""
+    from pxr import Usd, UsdGeom, UsdLux
+
+    def holds_casters(prim) -> bool:
+        return any(p.IsA(UsdGeom.Gprim) or p.IsA(UsdGeom.PointInstancer)
+                   or p.HasAPI(UsdLux.LightAPI)
+                   for p in Usd.PrimRange(prim, Usd.TraverseInstanceProxies()))
+
+    for prim in Usd.PrimRange(stage.GetPseudoRoot(), Usd.TraverseInstanceProxies()):
+        for attribute in prim.GetAttributes():
+            if attribute.GetNumTimeSamples() <= 1:
+                continue
+            kind = animation_kind(prim, attribute.GetName())
+            if kind not in READ_KINDS or kind == "cameras":
+                continue
+            if kind not in ("transforms", "visibility") or holds_casters(prim):
+                return True
+    return False
+
+
 def _time_range(stage, path) -> tuple[float, float] | None:
     """(start, end) of the stage's authored time range when it spans more than one time code."""
     if not stage.HasAuthoredTimeCodeRange():

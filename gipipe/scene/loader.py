@@ -29,6 +29,7 @@ from gipipe.scene.model import Material, Scene
 from gipipe.scene.settings import (_conform_policy, _effect_plan, _read_gipipe_attributes,
                                    _read_settings, _resolution, _stage_settings, _stage_units)
 from gipipe.scene.world import _world_bounds
+from gipipe.shot import animates_shadows
 
 
 def _listed(paths: list[str], shown: int = 3) -> str:
@@ -353,5 +354,6 @@ def load_stage(path: str | os.PathLike, *, time: float | None = None, camera: st
                   lights=loader.lights, camera=cam, settings=settings, effects=plan,
                   meters_per_unit=meters_per_unit, up_axis=up_axis,
                   time=None if time is None else float(time), bounds=bounds, warnings=warnings,
-                  dependencies=tuple(sorted({*_dependencies(stage), *mtlx_files})))
+                  dependencies=tuple(sorted({*_dependencies(stage), *mtlx_files})),
+                  animates_shadows=time is not None and animates_shadows(stage))
     return scene

@@ -225,6 +225,9 @@ class Scene:
     bounds: np.ndarray                    # (2, 3) float64 world-space min / max
     warnings: list[str] = field(default_factory=list)
     dependencies: tuple[str, ...] = ()    # every layer / asset file the composed stage read
+    # The stage animates a light or a shadow caster (`gipipe.shot.animates_shadows`): shadow
+    # maps are then a per-frame cost; otherwise one render serves every frame of the shot.
+    animates_shadows: bool = False
 
     @property
     def triangle_count(self) -> int:
@@ -276,6 +279,8 @@ DIGEST_SKIPS = frozenset({
     "reasons",          # EffectPlan: why each effect is in the plan (text for the log)
     "source",           # EffectPlan: authored or inferred (the requested set is hashed)
     "prim",             # StageSettings: the RenderSettings prim path
+    "animates_shadows",  # whether shadow maps may change over the shot (only how their time
+                         # is reported: the geometry and lights at the time code are hashed)
 })
 
 
