@@ -552,6 +552,9 @@ def main(argv: list[str] | None = None) -> int:
     from gipipe.progress import once_per_run
 
     try:
+        from gipipe.backends.gl.shadow_cache import budget_bytes
+
+        budget_bytes()   # a bad $GIPIPE_SHADOW_CACHE_MB is named before any work
         # Without standalone mode click returns (not raises) the code of a `typer.Exit`.
         with once_per_run(logging.getLogger("gipipe")):
             code = app(args=argv, standalone_mode=False)

@@ -183,10 +183,12 @@ def write_result(result: RenderResult, out: str | Path, stage: str, backend: str
     from gipipe.io.exr import write_layers
 
     write_layers(folder / "aovs.exr", layers, metadata)
+    shared = {"shadow_maps": result.metadata["shadow_maps"]} \
+        if "shadow_maps" in result.metadata else {}   # lights whose maps were rendered / reused
     write_json(folder / "timings.json", {
         "schema": TIMINGS_SCHEMA, "clock": result.clock, "passes_ms": result.timings_ms,
         "total_ms": None if result.cached else result.time_ms, "cached": result.cached,
-        "log": result.log, "non_finite": result.non_finite()})
+        **shared, "log": result.log, "non_finite": result.non_finite()})
     write_previews(folder, result.images, backend, preset, Path(out) / safe_name(stage))
     return folder
 

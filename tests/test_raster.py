@@ -360,7 +360,7 @@ def test_output_is_deterministic_and_finite(backend):
     np.testing.assert_array_equal(a.aovs["beauty"].data,
                                   a.aovs["direct"].data + a.aovs["emission"].data)
     assert a.aovs["emission"].data.max() > 10.0   # the light quad is visible
-    assert set(a.timings_ms) == {"gbuffer", "shadow", "direct"}
+    assert set(a.timings_ms) == {"gbuffer", "static_shadow_maps", "shadow", "direct"}
     assert a.clock == ("wall" if glc.is_software_renderer() else "gpu-timer-query")
 
 

@@ -438,12 +438,23 @@ class AOV:
         return 1 if self.data.ndim == 2 else self.data.shape[2]
 
 
+# Passes whose work one render does for many (`RenderResult.bake_ms`): the bake's lightmaps
+# (``bake*``) and what a shot or sweep shares because nothing it reads moves (``static_*``:
+# raster's static shadow maps, `gipipe.backends.gl.shadow_cache`).
+ONE_OFF_PREFIXES = ("bake", "static_")
+
+
+def is_one_off_pass(name: str) -> bool:
+    """Whether pass ``name`` is a one-off cost rather than a per-frame one."""
+    return name.startswith(ONE_OFF_PREFIXES)
+
+
 @dataclass
 class RenderResult:
     """What a backend returns, and the one result the pipeline scores, writes
     (`gipipe.render.write_result`) and reads back (`gipipe.render.read_result`): named AOVs,
-    per-pass timings (ms) and free-form metadata. Passes named ``bake*`` are one-off
-    precomputation (`bake_ms`), the others the per-frame cost (`frame_ms`). A mean of two
+    per-pass timings (ms) and free-form metadata. One-off passes (`is_one_off_pass`: ``bake*``,
+    ``static_*``) are precomputation (`bake_ms`), the others the per-frame cost (`frame_ms`). A mean of two
     independent renders (`mean_of`) keeps both as ``halves``."""
 
     backend: str
@@ -474,13 +485,13 @@ class RenderResult:
 
     @property
     def bake_ms(self) -> float | None:
-        """One-off precomputation (passes named ``bake*``); None when unknown (cached)."""
+        """One-off precomputation (`is_one_off_pass`); None when unknown (cached)."""
         return None if self.cached else sum(v for k, v in self.timings_ms.items()
-                                            if k.startswith("bake"))
+                                            if is_one_off_pass(k))
 
     @property
     def frame_ms(self) -> float | None:
-        """The per-frame cost: every pass but the bake passes; None when unknown (cached)."""
+        """The per-frame cost: every pass but the one-off passes; None when unknown (cached)."""
         return None if self.cached else self.time_ms - self.bake_ms
 
     @property

@@ -189,6 +189,9 @@ class PassTimer:
             raise ValueError(f"unknown clock {clock!r}")
         self.clock = clock
         self.samples: dict[str, list[float]] = {}
+        # Facts about the passes for the result's metadata (raster: shadow maps rendered or
+        # reused); the last frame's.
+        self.notes: dict = {}
 
     @contextmanager
     def __call__(self, name: str):
@@ -204,6 +207,11 @@ class PassTimer:
                 yield
             elapsed = query.elapsed * 1e-6  # ns -> ms
         self.samples.setdefault(name, []).append(elapsed)
+
+    def add(self, name: str, ms: float) -> None:
+        """Record one sample of pass ``name`` measured elsewhere (a pass timed in parts and
+        summed, or the cost of a reused output as first measured)."""
+        self.samples.setdefault(name, []).append(float(ms))
 
     def reset(self) -> None:
         """Forget all samples (e.g. after a warm-up frame)."""

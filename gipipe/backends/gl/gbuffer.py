@@ -154,6 +154,23 @@ def camera_frame_centre(scene) -> np.ndarray:
     return 0.5 * (np.asarray(scene.bounds[0], np.float64) + np.asarray(scene.bounds[1], np.float64))
 
 
+def _corner_order(tri) -> tuple[np.ndarray, np.ndarray]:
+    """The order of the geometry buffer's scene corners: triangle indices sorted by mesh, and
+    the corner indices into ``tri.positions`` they give."""
+    order = np.argsort(tri.mesh, kind="stable")   # already mesh-ordered; stays cheap if so
+    return order, (3 * order[:, None] + np.arange(3)).ravel()
+
+
+def corner_positions(scene) -> np.ndarray:
+    """(corner_count, 3) float64 world positions of `scene_geometry`'s corners, in its buffer
+    order (the scene's corners, then the light shapes'), for passes that recentre the geometry
+    elsewhere than on the camera (raster's shadow maps)."""
+    tri = scene.triangles()
+    shapes = [np.asarray(shape.positions, np.float64) for shape in light_shapes(scene.lights)]
+    return np.concatenate([np.asarray(tri.positions[_corner_order(tri)[1]], np.float64),
+                           *shapes]).reshape(-1, 3)
+
+
 def scene_geometry(scene) -> SceneGeometry:
     """The scene's `SceneGeometry`, uploaded on first use and cached with the scene."""
     cached = _geometry_cache.get(scene)
@@ -163,8 +180,7 @@ def scene_geometry(scene) -> SceneGeometry:
     tri = scene.triangles()
     centre = camera_frame_centre(scene)
     scale = 1.0
-    order = np.argsort(tri.mesh, kind="stable")   # already mesh-ordered; stays cheap if so
-    corners = (3 * order[:, None] + np.arange(3)).ravel()
+    order, corners = _corner_order(tri)
     local = ((tri.positions[corners] - centre) / scale).astype(np.float32)
     normals = np.ascontiguousarray(tri.normals[corners], np.float32)
     uv = np.ascontiguousarray(tri.uv[corners], np.float32)

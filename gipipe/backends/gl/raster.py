@@ -36,7 +36,9 @@ after ``warmup`` frames, wall clock on llvmpipe (`PassTimer`).
 """
 from __future__ import annotations
 
+import hashlib
 import math
+import weakref
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -46,8 +48,10 @@ from gipipe.backends.base import (AOV_UNITS, Backend, RenderResult, Settings, fr
                                   setting, warmup_setting)
 from gipipe.backends.gl.context import (PassTimer, bind_textures, fullscreen_quad, get_context,
                                         is_software_renderer, load_program, renderer_name, timed)
-from gipipe.backends.gl.gbuffer import (GBUFFER_TARGETS, GBuffer, cutout_samplers, read_texture,
-                                        render_gbuffer, rigid_camera, scene_geometry)
+from gipipe.backends.gl import shadow_cache
+from gipipe.backends.gl.gbuffer import (GBUFFER_TARGETS, GBuffer, corner_positions,
+                                        cutout_samplers, read_texture, render_gbuffer,
+                                        rigid_camera, scene_geometry)
 from gipipe.backends.passes import Pass, PassGraph
 from gipipe.lights import dome_ambient_sh, dome_radiance
 
@@ -535,12 +539,11 @@ def _atlas(ctx, size: int) -> _ShadowAtlas:
     return _atlases[size]
 
 
-def _render_shadow_view(ctx, scene, view: ShadowView, atlas: _ShadowAtlas) -> None:
+def _render_shadow_view(ctx, casters: "_MapGeometry", view: ShadowView,
+                        atlas: _ShadowAtlas) -> None:
     import moderngl
 
-    geometry = scene_geometry(scene)
-    program = load_program("shadow.vert.glsl", "shadow.frag.glsl")
-    vao = geometry.vertex_array(program)
+    geometry, program, vao = casters.geometry, casters.program, casters.vao
     s = atlas.size
     atlas.fbo.use()
     ctx.viewport = (0, 0, 6 * s, s)
@@ -557,13 +560,100 @@ def _render_shadow_view(ctx, scene, view: ShadowView, atlas: _ShadowAtlas) -> No
         rotation = np.eye(4)
         if view.cube:
             rotation[:3, :3] = _FACE_AXES[face]
-        model_view = rotation @ view.light_from_world @ geometry.world_from_local
+        model_view = rotation @ view.light_from_world @ casters.world_from_local
         _write_matrix(program, "u_model_view", model_view)
         _write_matrix(program, "u_projection", view.projections[0 if not view.cube else face])
         for d in draws:
             bind_textures(program, cutout_samplers(program, d))   # cutouts cast no shadow
             vao.render(moderngl.TRIANGLES, vertices=d.count, first=d.first)
     ctx.disable(moderngl.DEPTH_TEST)
+
+
+@dataclass(eq=False)
+class _MapGeometry:
+    """The casters as the shadow pass draws them: the scene's corners recentred on ``centre``
+    (world, float64; a light's first sample point, or the scene's centre for a DistantLight)
+    instead of the camera, so a map is the same whatever the camera (and a shot's frames can
+    share it); float32 positions relative to a point at the light also keep the depth they
+    give as precise as the map resolves it. uv and draws are the G-buffer geometry's."""
+
+    geometry: object
+    program: object
+    centre: np.ndarray
+    buffer: object = None
+    vao: object = None
+
+    @property
+    def world_from_local(self) -> np.ndarray:
+        m = np.eye(4)
+        m[:3, 3] = self.centre
+        return m
+
+    def release(self) -> None:
+        for obj in (self.vao, self.buffer):
+            if obj is not None:
+                obj.release()
+        self.vao = self.buffer = None
+
+
+def _map_centre(scene, views: list[ShadowView]) -> np.ndarray:
+    """Where a light's shadow geometry is recentred (`_MapGeometry`)."""
+    if views[0].cube:
+        return np.asarray(views[0].origin, np.float64)
+    return 0.5 * (np.asarray(scene.bounds[0], np.float64) + np.asarray(scene.bounds[1], np.float64))
+
+
+def _map_geometry(ctx, scene, centre: np.ndarray) -> _MapGeometry:
+    """The casters recentred on ``centre`` in a vertex buffer of their own (`_MapGeometry`)."""
+    geometry = scene_geometry(scene)
+    program = load_program("shadow.vert.glsl", "shadow.frag.glsl")
+    local = np.ascontiguousarray(corner_positions(scene) - centre, np.float32)
+    buffer = ctx.buffer(local.tobytes())
+    content = [(buffer, "3f", "in_position")]
+    if "in_uv" in program:
+        content.append((geometry.uv, "2f", "in_uv"))
+    return _MapGeometry(geometry, program, centre, buffer, ctx.vertex_array(program, content))
+
+
+_caster_digests: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def caster_digest(scene) -> str:
+    """A digest of everything a shadow map reads of the scene: every corner's world position
+    (float64), the uvs and draws (mesh, light shape, range) and each cut-out draw's mask and
+    wrap modes. Computed once per loaded scene."""
+    found = _caster_digests.get(scene)
+    if found is not None:
+        return found
+    geometry = scene_geometry(scene)
+    h = hashlib.sha256(np.ascontiguousarray(corner_positions(scene), np.float64).tobytes())
+    h.update(geometry.uv.read())
+    for draw in geometry.draws:
+        h.update(repr((draw.first, draw.count, draw.mesh, draw.light)).encode())
+        if draw.cutout is not None:
+            mask, wrap = draw.cutout
+            h.update(repr(("cutout", tuple(wrap))).encode())
+            if mask is not None:
+                h.update(mask.read())
+    _caster_digests[scene] = digest = h.hexdigest()
+    return digest
+
+
+def shadow_map_key(scene, views: list[ShadowView], size: int) -> str:
+    """The key of a light's shadow maps in `gipipe.backends.gl.shadow_cache`: the casters
+    (`caster_digest`), the map size and every field of every view that the map pass reads
+    (matrices, depth range, tiles, what it leaves out). Lookup settings (PCF, biases) and the
+    camera are not in it: they do not change the map."""
+    h = hashlib.sha256(caster_digest(scene).encode())
+    h.update(repr(int(size)).encode())
+    h.update(np.asarray(_map_centre(scene, views), np.float64).tobytes())
+    for view in views:
+        h.update(repr((view.cube, tuple(view.faces), view.exclude_mesh, view.exclude_light,
+                       tuple(map(float, view.depth_range)))).encode())
+        h.update(np.ascontiguousarray(view.light_from_world, np.float64).tobytes())
+        for projection in view.projections:
+            h.update(np.ascontiguousarray(projection, np.float64).tobytes())
+    return h.hexdigest()
 
 
 def _accumulate_visibility(ctx, gbuffer: GBuffer, view: ShadowView, atlas, target_fbo,
@@ -589,11 +679,44 @@ def _accumulate_visibility(ctx, gbuffer: GBuffer, view: ShadowView, atlas, targe
     ctx.disable(moderngl.BLEND)
 
 
+def _shadow_maps(ctx, scene, views: list[ShadowView], settings: RasterSettings, timer, clock
+                 ) -> tuple["shadow_cache.ShadowMaps | None", bool]:
+    """A light's maps from `gipipe.backends.gl.shadow_cache`, drawn now when they are not kept
+    yet (or ``timer``'s own render drew them: it draws them every frame, so its timings are
+    those of a render without reuse). Returns (maps, drawn now); (None, True) when they are
+    too large for the cache, for the caller to draw view by view. ``clock`` times the drawing
+    (pass "maps")."""
+    size = int(settings.shadow_map_size)
+    nbytes = len(views) * 6 * size * size * 4   # a strip of six S x S tiles, 32-bit depth
+    if not shadow_cache.fits(nbytes):
+        shadow_cache.counts["rendered"] += 1
+        return None, True
+    key = shadow_map_key(scene, views, size)
+    maps = shadow_cache.lookup(key)
+    if maps is not None and not maps.drawn_by(timer):
+        shadow_cache.counts["reused"] += 1
+        return maps, False
+    if maps is None:
+        maps = shadow_cache.store(shadow_cache.ShadowMaps(
+            key, [_ShadowAtlas(ctx, size) for _ in views], nbytes), timer)
+    with clock("maps"):
+        casters = _map_geometry(ctx, scene, _map_centre(scene, views))
+        for view, atlas in zip(views, maps.atlases):
+            _render_shadow_view(ctx, casters, view, atlas)
+        casters.release()
+    maps.samples.append(clock.samples["maps"][-1])
+    shadow_cache.counts["rendered"] += 1
+    return maps, True
+
+
 def shade_direct(scene, gbuffer: GBuffer, settings: RasterSettings | None = None,
                  timer: PassTimer | None = None) -> DirectLighting:
     """Direct lighting of every non-dome light at the G-buffer's pixels (module doc).
 
-    timer: optional `PassTimer`; passes "shadow" (maps + visibility) and "direct".
+    timer: optional `PassTimer`; passes `shadow_map_pass(scene)` (drawing the shadow maps, or
+    for static ones what drawing the reused maps took), "shadow" (their lookups: visibility)
+    and "direct"; ``timer.notes["shadow_maps"]`` counts the lights whose maps were rendered
+    and reused (`gipipe.backends.gl.shadow_cache`).
     """
     import moderngl
 
@@ -605,22 +728,47 @@ def shade_direct(scene, gbuffer: GBuffer, settings: RasterSettings | None = None
               and not (l.type == "mesh" and l.mesh_index is None)]
 
     visibility: dict[int, object] = {}
-    with timed(timer, "shadow"):
-        if settings.shadows:
-            atlas = _atlas(ctx, settings.shadow_map_size)
-            for index, light in enumerate(lights):
-                views = shadow_views(scene, light, settings)
-                if not views:
-                    continue
-                target = _take_texture(ctx, (w, h), 2)   # (sum w V, sum w)
-                fbo = ctx.framebuffer([target])
-                fbo.clear(0.0, 0.0, 0.0, 0.0)
+    # Each light's maps and lookups are timed apart and summed into one sample per pass.
+    clock = PassTimer(ctx, None if timer is None else timer.clock)
+    rendered = reused = 0
+    reused_ms = 0.0
+    if settings.shadows:
+        for index, light in enumerate(lights):
+            views = shadow_views(scene, light, settings)
+            if not views:
+                continue
+            target = _take_texture(ctx, (w, h), 2)   # (sum w V, sum w)
+            fbo = ctx.framebuffer([target])
+            fbo.clear(0.0, 0.0, 0.0, 0.0)
+            maps, drew = _shadow_maps(ctx, scene, views, settings, timer, clock)
+            if maps is None:   # too large to keep: each view drawn into one strip, then read
+                atlas = _atlas(ctx, settings.shadow_map_size)
+                casters = _map_geometry(ctx, scene, _map_centre(scene, views))
                 for view in views:
-                    _render_shadow_view(ctx, scene, view, atlas)
-                    _accumulate_visibility(ctx, gbuffer, view, atlas, fbo, settings,
-                                           world_from_camera_view)
-                fbo.release()
-                visibility[index] = target
+                    with clock("maps"):
+                        _render_shadow_view(ctx, casters, view, atlas)
+                    with clock("lookups"):
+                        _accumulate_visibility(ctx, gbuffer, view, atlas, fbo, settings,
+                                               world_from_camera_view)
+                casters.release()
+            else:
+                with clock("lookups"):
+                    for view, atlas in zip(views, maps.atlases):
+                        _accumulate_visibility(ctx, gbuffer, view, atlas, fbo, settings,
+                                               world_from_camera_view)
+                if not drew:
+                    reused_ms += maps.ms
+            rendered, reused = rendered + drew, reused + (not drew)
+            fbo.release()
+            visibility[index] = target
+    if timer is not None:
+        # Static maps are a one-off cost: reused ones report what drawing them took (as the
+        # bake reports its lightmaps'); maps that may move are the cost of this frame.
+        drawn_ms = sum(clock.samples.get("maps", []))
+        timer.add(shadow_map_pass(scene),
+                  drawn_ms + (0.0 if scene.animates_shadows else reused_ms))
+        timer.add("shadow", sum(clock.samples.get("lookups", [])))
+        timer.notes["shadow_maps"] = {"rendered": rendered, "reused": reused}
 
     direct = _take_texture(ctx, (w, h), 4)
     with timed(timer, "direct"):
@@ -792,10 +940,18 @@ def gbuffer_pass() -> Pass:
     return Pass("gbuffer", writes=GBUFFER_TARGETS)
 
 
-def lighting_passes() -> tuple[Pass, Pass]:
-    """`shade_direct`'s two passes: the shadow maps and the visibility they give, then the
-    light (the raw direct light and the dome's ambient E(n) / pi)."""
-    return (Pass("shadow", reads=("position", "normal"), writes=("visibility",)),
+def shadow_map_pass(scene=None) -> str:
+    """The name of the shadow-map pass: ``static_shadow_maps``, a one-off cost
+    (`gipipe.backends.base.is_one_off_pass`), unless the stage animates a light or a caster
+    (``scene.animates_shadows``): then ``shadow_maps``, a per-frame cost."""
+    return "shadow_maps" if getattr(scene, "animates_shadows", False) else "static_shadow_maps"
+
+
+def lighting_passes(scene=None) -> tuple[Pass, Pass, Pass]:
+    """`shade_direct`'s passes: the shadow maps (`shadow_map_pass`), the visibility they give,
+    then the light (the raw direct light and the dome's ambient E(n) / pi)."""
+    return (Pass(shadow_map_pass(scene), writes=("shadow_maps",)),
+            Pass("shadow", reads=("position", "normal", "shadow_maps"), writes=("visibility",)),
             Pass("direct", reads=("position", "mapped_normal", "albedo", "visibility"),
                  writes=("direct_light", "ambient")))
 
@@ -847,7 +1003,7 @@ class RasterBackend(Backend):
         # The direct AOV and beauty are read back and summed on the CPU; beauty holds the
         # direct light only when the plan asks for it (emission always, base.py).
         lit = ("direct_light", "ambient", "albedo")
-        return PassGraph(self.name, [gbuffer_pass(), *lighting_passes()], {
+        return PassGraph(self.name, [gbuffer_pass(), *lighting_passes(scene)], {
             "direct": lit, "emission": ("emission",),
             "beauty": ("emission",) + (lit if "direct" in plan else ())})
 
@@ -889,6 +1045,7 @@ class RasterBackend(Backend):
             result.add("beauty", np.broadcast_to(beauty, albedo.shape))
         result.timings_ms = timer.ms
         result.clock = timer.clock
+        result.metadata.update(timer.notes)
         result.metadata.update({
             "renderer": renderer_name(), "software_renderer": is_software_renderer(),
             "frames": settings.frames, "warmup": settings.warmup,

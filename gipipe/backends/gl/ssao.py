@@ -244,6 +244,7 @@ class ScreenSpaceBackend(Backend):
         timer = PassTimer(get_context())
         aovs, log = self.run_frames(settings, timer, render_frame)
         result = RenderResult(self.name, "", settings, timings_ms=timer.ms, clock=timer.clock)
+        result.metadata.update(timer.notes)
         for name, data in aovs.items():
             result.add(name, data)
         result.log.extend(log)
@@ -273,12 +274,13 @@ def ao_passes(settings, ao_reads=(), downsample_reads=(), fused: bool = False) -
 
 
 def screen_space_passes(name: str, settings, plan, ao_reads=(), downsample_reads=(),
-                        extra=(), bounce: bool = False):
+                        extra=(), bounce: bool = False, scene=None):
     """The `PassGraph` of SSAO's and SSDO's sphere and hemisphere methods (module doc): the
     G-buffer, the raster pass' light, `ao_passes`, and the composite, which reads the light and
     writes beauty and the composed direct (and SSDO's indirect, ``bounce``). With downsampling
     and a composite, the composite upsamples (so the upsample pass is not declared). ``extra``:
-    passes before the AO chain (SSDO's peel)."""
+    passes before the AO chain (SSDO's peel); ``scene`` names the shadow-map pass
+    (`gipipe.backends.gl.raster.shadow_map_pass`)."""
     from gipipe.backends.gl.raster import gbuffer_pass, lighting_passes
     from gipipe.backends.passes import Pass, PassGraph
 
@@ -292,11 +294,11 @@ def screen_space_passes(name: str, settings, plan, ao_reads=(), downsample_reads
                "direct": ("lit_direct",)}
     if bounce:
         outputs["indirect"] = ("lit_indirect",)
-    return PassGraph(name, [gbuffer_pass(), *lighting_passes(), *extra, *chain, composite],
+    return PassGraph(name, [gbuffer_pass(), *lighting_passes(scene), *extra, *chain, composite],
                      outputs)
 
 
-def thesis_passes(name: str, plan, ssdo: bool):
+def thesis_passes(name: str, plan, ssdo: bool, scene=None):
     """The `PassGraph` of ``method = "thesis"`` (`gipipe.backends.gl.thesis`): the G-buffer,
     the raster pass' light, ao, blur, and the composition, which always runs (it brings the
     blurred AO back to full resolution). The light is read only for a plan with radiance: by
@@ -311,7 +313,7 @@ def thesis_passes(name: str, plan, ssdo: bool):
     ao_reads = ("depth", "normal") + (("position", "albedo") if ssdo else ()) \
         + (("emission",) + light if ssdo and lit else ())
     return PassGraph(name, [
-        gbuffer_pass(), *lighting_passes(),
+        gbuffer_pass(), *lighting_passes(scene),
         Pass("ao", reads=ao_reads, writes=("raw_ao",)),
         Pass("blur", reads=("raw_ao", "depth"), writes=("ao_blurred",)),
         Pass("composite", reads=("ao_blurred", "emission", "albedo", "depth")
@@ -440,8 +442,8 @@ class SSAOBackend(ScreenSpaceBackend):
 
     def passes(self, scene, settings: SSAOSettings, plan):
         if settings.method == "thesis":
-            return thesis_passes(self.name, plan, ssdo=False)
-        return screen_space_passes(self.name, settings, plan)
+            return thesis_passes(self.name, plan, ssdo=False, scene=scene)
+        return screen_space_passes(self.name, settings, plan, scene=scene)
 
     def _render(self, scene, settings: SSAOSettings, plan, *, ao_radius: float) -> RenderResult:
         from gipipe.backends.gl.context import load_program

@@ -158,7 +158,7 @@ class SSDOBackend(ScreenSpaceBackend):
 
     def passes(self, scene, settings: SSDOSettings, plan):
         if settings.method == "thesis":
-            return thesis_passes(self.name, plan, ssdo=True)
+            return thesis_passes(self.name, plan, ssdo=True, scene=scene)
         # The bounce (the plan's indirect) reads the light at the senders: through the
         # downsample pass, which precomputes it per texel, or in the ao pass itself.
         bounce = "indirect" in plan
@@ -168,7 +168,7 @@ class SSDOBackend(ScreenSpaceBackend):
         return screen_space_passes(
             self.name, settings, plan, bounce=bounce, extra=peel, downsample_reads=light,
             ao_reads=light + (("emission", "albedo") if bounce else ())
-            + (("second_layer",) if peel else ()))
+            + (("second_layer",) if peel else ()), scene=scene)
 
     def _render(self, scene, settings: SSDOSettings, plan, *, ao_radius: float) -> RenderResult:
         from gipipe.backends.gl.context import load_program
