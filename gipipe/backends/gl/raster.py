@@ -20,7 +20,10 @@ Per light, ``direct = albedo / pi * E * V``:
         (1 for a point light), each filtered with PCF; their mean is the fraction of the light
         a point sees, which gives the penumbra. An emissive mesh is left out of its own maps,
         a sphere / rect / disk light's shape (drawn in the G-buffer, `gipipe.lightshapes`) out
-        of its own; other lights' shapes cast shadows like any geometry.
+        of its own; other lights' shapes cast shadows like any geometry. The maps are drawn
+        from the casters recentred on the light, never the camera, and kept between renders
+        under a digest of what draws them (`gipipe.backends.gl.shadow_cache`): a shot's static
+        lights are drawn once.
     DomeLight: an ambient term, ``ambient(n) * albedo`` with ambient(n) = E(n) / pi the dome's
         irradiance over pi at the normal (its radiance L for a constant dome: the reflected
         radiance of an unoccluded diffuse surface under it; a lat-long texture is prefiltered
@@ -31,7 +34,9 @@ AOVs: ``direct`` (with the dome's ambient term), ``emission`` (the visible face'
 radiance, front faces only; the dome's radiance on the background) and ``beauty = direct +
 emission`` (emission always included, as in every backend: gipipe/backends/base.py); only what
 the plan asks.
-Timings: ``gbuffer``, ``shadow`` (maps and visibility), ``direct``; median of ``frames`` frames
+Timings: ``gbuffer``, ``static_shadow_maps`` (one-off; ``shadow_maps``, per frame, on a stage
+that animates a light or caster: `shadow_map_pass`), ``shadow`` (visibility), ``direct``;
+median of ``frames`` frames
 after ``warmup`` frames, wall clock on llvmpipe (`PassTimer`).
 """
 from __future__ import annotations

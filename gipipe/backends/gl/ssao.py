@@ -16,7 +16,8 @@ Alisavakis 2018, *Real Time Graphics Rendering Capabilities of Modern Game Engin
 Passes of the sphere and hemisphere methods (the multi-pass structure of the thesis, ch. 3.3.5):
 
     gbuffer     view-space position and normal (raster G-buffer; mesh normals, linear depth)
-    [shadow, direct]  the raster pass' direct light, only when the plan asks for radiance
+    [static_shadow_maps, shadow, direct]  the raster pass' direct light, only when the plan
+                asks for radiance
     [downsample]      1/2 or 1/4 resolution G-buffer (``downsampling`` 1, 2)
     ao          ``ssao.frag.glsl``: per pixel N and P; per sample of a spherical kernel of
                 uniformly distributed points in mirror pairs (sphere point picking; pair p of
