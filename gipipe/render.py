@@ -183,10 +183,12 @@ def write_result(result: RenderResult, out: str | Path, stage: str, backend: str
     from gipipe.io.exr import write_layers
 
     write_layers(folder / "aovs.exr", layers, metadata)
+    shared = {"shadow_maps": result.metadata["shadow_maps"]} \
+        if "shadow_maps" in result.metadata else {}   # lights whose maps were rendered / reused
     write_json(folder / "timings.json", {
         "schema": TIMINGS_SCHEMA, "clock": result.clock, "passes_ms": result.timings_ms,
         "total_ms": None if result.cached else result.time_ms, "cached": result.cached,
-        "log": result.log, "non_finite": result.non_finite(),
+        **shared, "log": result.log, "non_finite": result.non_finite(),
         # What the view keeps resident from its precomputation (probes x bytes), when it has one.
         **({"memory_bytes": int(result.metadata["memory_bytes"])}
            if "memory_bytes" in result.metadata else {})})

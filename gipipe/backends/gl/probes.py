@@ -212,7 +212,7 @@ class ProbesBackend(Backend):
                                                                    "albedo")
         passes = [Pass("bake", writes=("probes",)), gbuffer_pass()]
         if not baked_direct:
-            passes += lighting_passes()
+            passes += lighting_passes(scene)
         passes.append(Pass("probe_lighting", reads=("probes", "position", "mapped_normal",
                                                     "albedo"), writes=probe_writes))
         beauty = ("emission",) + (direct if "direct" in plan else ()) \
