@@ -330,6 +330,7 @@ def test_a_shot_whose_only_motion_is_a_dynamic_prim_bakes_once(tmp_path):
 def test_timings_json_has_the_one_off_bake_and_the_resident_memory(tmp_path):
     import json
 
+    from gipipe.backends.base import is_one_off_pass
     from gipipe.render import write_result
 
     scene = furnace(tmp_path, albedo=0.0)
@@ -338,7 +339,9 @@ def test_timings_json_has_the_one_off_bake_and_the_resident_memory(tmp_path):
     timings = json.loads((write_result(result, tmp_path / "out", "furnace")
                           / "timings.json").read_text())
     assert {"bake", "gbuffer", "probe_lighting"} <= set(timings["passes_ms"])
-    assert result.bake_ms == timings["passes_ms"]["bake"] > 0
+    # One-off: the probes' bake and raster's static shadow maps (`is_one_off_pass`).
+    one_off = sum(v for k, v in timings["passes_ms"].items() if is_one_off_pass(k))
+    assert timings["passes_ms"]["bake"] > 0 and result.bake_ms == pytest.approx(one_off)
     assert result.frame_ms == pytest.approx(sum(timings["passes_ms"].values()) - result.bake_ms)
     r = backend.settings_for("default").depth_resolution
     per_probe = 2 * 9 * 3 * 4 + r * r * 2 * 4 + 1      # two SH fields, moments, validity

@@ -301,6 +301,7 @@ class ProbesBackend(Backend):
         result.timings_ms = ({"bake": round(field.bake_ms, 3)} if field is not None else {}) \
             | frame_ms
         result.metadata["frame_ms"] = round(sum(frame_ms.values()), 4)
+        result.metadata.update(timer.notes)   # e.g. raster's shadow maps rendered / reused
         if field is not None:
             grid = field.grid
             result.metadata.update({
