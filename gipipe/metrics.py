@@ -26,6 +26,11 @@ metric             definition (means over pixels and channels)               bet
                    ``_median``, ``_q3`` its weighted quartiles. mode
                    ``ldr`` for AO (display values in [0, 1]), ``hdr``
                    for radiance
+``leak``           indirect light on surfaces the reference sees dark:       lower
+                   mean(x) over `dark_region` (radiance units)
+``leak_rel``       ``leak`` / the reference's mean indirect over the         lower
+                   surfaces; below `LEAK_DARK_FRACTION` for any backend
+                   that puts no light where the reference has none
 =================  ========================================================  ===============
 
 x is the test image, y the reference. The 0.01 terms keep relMSE and SMAPE finite in black
@@ -52,7 +57,7 @@ EPSILON = 0.01
 # FLIP's default viewing condition: a 0.7 m viewing distance from a 3840-pixel, 0.7 m wide
 # monitor (flip-evaluator's own default, 67 pixels per degree).
 FLIP_PIXELS_PER_DEGREE = 67.0
-LOWER_IS_BETTER = frozenset({"mse", "rmse", "relmse", "smape"})
+LOWER_IS_BETTER = frozenset({"mse", "rmse", "relmse", "smape", "leak", "leak_rel"})
 HIGHER_IS_BETTER = frozenset({"psnr", "ssim"})
 # Blender's render tests: a pixel "differs" above this (display-referred) difference ...
 BLENDER_PIXEL_THRESHOLD = 0.016
@@ -356,6 +361,87 @@ def flip_statistics(error: np.ndarray, mask=None) -> dict[str, float]:
     e = np.asarray(error) if mask is None else np.asarray(error)[np.asarray(mask, bool)]
     q1, median, q3 = _weighted_percentiles(e, (0.25, 0.5, 0.75))
     return {"mean": float(e.mean(dtype=np.float64)), "q1": q1, "median": median, "q3": q3}
+
+
+# --------------------------------------------------------------------------------------------
+# Leak: indirect light where the reference has (almost) none
+# --------------------------------------------------------------------------------------------
+#
+# Approximations that interpolate light through space (probe grids, voxel cones, screen-space
+# gathers across a thin wall) put light on surfaces that no path reaches. The dark region is
+# where the reference's indirect is below LEAK_DARK_FRACTION of its mean over the surfaces; the
+# leak is the test's mean indirect there. 1 % is far below what a viewer reads as lit (6.6 stops
+# under the mean) yet far above the float noise of a truly black pixel (exactly 0 in the
+# reference when no path reaches a light), and it bounds what real light can contribute: a
+# backend that matches the reference has leak_rel below the fraction, so a leak_rel above it
+# cannot be real light. A stage "has rooms" when that region is a room's worth of pixels, not
+# a few crease pixels: at least LEAK_MIN_PIXELS and LEAK_MIN_SHARE of the surfaces.
+LEAK_DARK_FRACTION = 0.01
+LEAK_MIN_PIXELS = 16          # a 4x4 patch: fewer is no room, and its mean is noise
+LEAK_MIN_SHARE = 0.02         # of the surfaces pixels
+DARK_REGION = "dark"          # the region name of the leak rows in metrics.csv
+DARK_NEIGHBOURHOOD_PX = 3     # a dark pixel's whole 3x3 neighbourhood is dark (`dark_region`)
+
+
+def _channel_mean(image: np.ndarray) -> np.ndarray:
+    """(h, w) float64: the mean over channels of an (h, w) or (h, w, 3) image."""
+    a = np.asarray(image, np.float64)
+    return a if a.ndim == 2 else a.mean(axis=2)
+
+
+def dark_region(reference, surfaces, fraction: float = LEAK_DARK_FRACTION,
+                min_pixels: int = LEAK_MIN_PIXELS,
+                min_share: float = LEAK_MIN_SHARE) -> tuple[np.ndarray, float] | None:
+    """((h, w) bool dark mask, the reference's mean indirect over ``surfaces``), or None when
+    the stage has no rooms to measure a leak in.
+
+    reference: (h, w, 3) indirect radiance (the mean reference); surfaces: (h, w) bool, the
+    pixels that see non-emitting geometry (never the background, which is black in every
+    backend). A pixel is dark when the mean over its channels is below ``fraction`` of the
+    channel mean over the surfaces, and so is that of every surface pixel in its 3x3
+    neighbourhood. None when the surfaces receive no indirect light at all
+    (nothing is darker than anything else), or the dark region holds fewer than ``min_pixels``
+    pixels or ``min_share`` of the surfaces. A 3x3 patch of lit pixels whose few paths all
+    missed at this spp still counts as dark, a bias the reference-noise row's leak bounds.
+    """
+    y = _as_image("reference", reference)
+    if surfaces is None:
+        return None
+    m = np.asarray(surfaces, bool)
+    if m.shape != y.shape[:2]:
+        raise MetricError(f"surfaces {m.shape} does not match the image {y.shape[:2]}")
+    if not m.any():
+        return None
+    from scipy.ndimage import maximum_filter
+
+    level = _channel_mean(y)
+    mean = float(level[m].mean())
+    if not mean > 0:
+        return None
+    # Dark when the pixel and every surface pixel among its 8 neighbours are: a lit pixel whose
+    # few paths all missed at a low spp is no room (the Cornell box's 4-spp reference has 6.2 %
+    # of its surfaces at exactly 0, never 3x3 of them), and a room loses one pixel at its rim.
+    neighbourhood = maximum_filter(np.where(m, level, 0.0), size=DARK_NEIGHBOURHOOD_PX,
+                                   mode="constant", cval=0.0)
+    dark = m & (neighbourhood < fraction * mean)
+    count = int(np.count_nonzero(dark))
+    if count < min_pixels or count < min_share * np.count_nonzero(m):
+        return None
+    return dark, mean
+
+
+def leak_metrics(test, reference, surfaces, **region) -> dict[str, float]:
+    """{"leak", "leak_rel"} of ``test`` against ``reference`` (both (h, w, 3) indirect
+    radiance): the test's mean over the pixels and channels of `dark_region`, and that divided
+    by the reference's mean over ``surfaces``; {} when the stage has no dark region.
+    ``region``: `dark_region`'s thresholds."""
+    x, y, _ = _pair(test, reference)
+    found = dark_region(y, surfaces, **region)
+    if found is None:
+        return {}
+    dark, mean = found
+    value = _masked_mean(x, dark)
+    return {"leak": value, "leak_rel": value / mean}
 
 
 # --------------------------------------------------------------------------------------------

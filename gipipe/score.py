@@ -99,6 +99,9 @@ EDGE_BAND_PX = 3                # halos and missing senders live within a few pi
 PSNR_CAP_DB = 100.0             # identical images: a finite stand-in for +inf (gates reject inf)
 STAGE_SUFFIXES = (".usda", ".usdc", ".usd", ".usdz")
 REGIONS_FILE = "regions.exr"    # DIR/<stage>/regions.exr: the region masks of the stage
+LEAK_AOV = "indirect"           # the AOV the leak rows measure (gipipe.metrics.leak_metrics)
+# Part of every score job's key: a change to the dark region's rule rescored every job.
+LEAK_RULE = (M.LEAK_DARK_FRACTION, M.LEAK_MIN_PIXELS, M.LEAK_MIN_SHARE)
 
 
 # --------------------------------------------------------------------------------------------
@@ -162,8 +165,29 @@ def score_aovs(test: RenderResult, reference: RenderResult, regions: dict, folde
                     row["noise_band"] = abs(_finite_metric(metric, halves[0][region][metric])
                                             - _finite_metric(metric, halves[1][region][metric]))
                 rows.append(row)
+        if aov == LEAK_AOV:
+            rows += leak_rows(x, y, surfaces, reference.halves)
         if folder is not None:
             write_error_maps(folder, aov, x, y, flip_error)
+    return rows
+
+
+def leak_rows(test: np.ndarray, reference: np.ndarray, surfaces, halves=None) -> list[dict]:
+    """The ``leak`` and ``leak_rel`` rows (region `metrics.DARK_REGION`) of an indirect image
+    against the (mean) reference, none when the stage has no dark region
+    (`gipipe.metrics.dark_region`). With the reference's ``halves``, each row's ``noise_band``
+    is the same metric with the dark region taken from each half alone, differenced: how much
+    the reference's noise moves the region's edge."""
+    values = M.leak_metrics(test, reference, surfaces)
+    bands = None
+    if halves is not None and all(LEAK_AOV in h.aovs for h in halves):
+        bands = [M.leak_metrics(test, h.aovs[LEAK_AOV].data, surfaces) for h in halves]
+    rows = []
+    for metric, value in values.items():
+        row = {"aov": LEAK_AOV, "region": M.DARK_REGION, "metric": metric, "value": value}
+        if bands is not None and all(metric in b for b in bands):
+            row["noise_band"] = abs(bands[0][metric] - bands[1][metric])
+        rows.append(row)
     return rows
 
 
@@ -687,7 +711,8 @@ class StageJobs:
         key = job_key(kind="score", digest=self.digest, backend=backend, preset=preset,
                       settings=settings.to_json(), reference=reference_settings,
                       twin=self.reference.halves is not None,
-                      band=self.options.edge_band_px, flip=self.options.flip)
+                      band=self.options.edge_band_px, flip=self.options.flip,
+                      leak=LEAK_RULE)
         with job_lock(self.options.out, job, blocking) as held:
             if not held:
                 return False

@@ -14,6 +14,8 @@ Stages:
     parallel_planes  analytic: two parallel planes gap h, AO radius R = 2h, AO = (h/R)^2 = 0.25
     hallway_walk     a shot (16 frames): the camera walks down the hallway past a pillar
     moving_occluder  a shot (16 frames): a box slides along the foot of a wall, camera static
+    two_rooms        leak: two closed rooms sharing a wall 1/20 of a probe spacing thick, one lit
+    corridor_door    leak: a lit room and a dark corridor joined by a doorway (real light)
 """
 from __future__ import annotations
 
@@ -35,6 +37,15 @@ CORNELL_FOV_DEG = 39.3077  # full field of view, square image
 PARALLEL_GAP = 1.0         # h
 PARALLEL_RADIUS = 2.0      # R = 2h -> AO = 0.25
 SHOT_FRAMES = 16           # the shots' length: enough consecutive pairs for flicker, fast tests
+# The leak stages (two_rooms, corridor_door): a 4 x 3 unit floor plan, rooms 2.5 high, seen from
+# straight above with the near clipping plane cutting the ceiling away, so the rooms stay closed
+# for every ray but the camera's. The shared wall is LEAK_WALL = PROBE_SPACING / 20 thick: a
+# probe grid of that spacing has probes on both sides of it (or inside it) whose interpolation
+# carries the lit room's light into the dark one.
+PROBE_SPACING = 1.0        # world units: the probe spacing the leak stages are designed for
+LEAK_WALL = PROBE_SPACING / 20
+ROOM_HEIGHT = 2.5
+LEAK_CUT = 0.05            # the near plane cuts the walls this far below the ceiling
 
 
 # --------------------------------------------------------------------------------------------
@@ -452,6 +463,98 @@ def build_parallel_planes(path: Path, resolution=(128, 128)) -> None:
     stage.GetRootLayer().Save()
 
 
+def leak_shell(stage, g: str, walls, floor, x=(-2.0, 2.0), z=(-1.5, 1.5)) -> None:
+    """A closed box of rooms under ``g``: floor, ceiling and four outer walls facing inward over
+    the floor plan ``x`` by ``z`` (y in [0, ROOM_HEIGHT]). The outer walls overlap the floor and
+    ceiling by one wall thickness, so no ray slips out through a seam."""
+    (x0, x1), (z0, z1), h, e = x, z, ROOM_HEIGHT, LEAK_WALL
+    quad(stage, f"{g}/Floor", [(x0, 0, z1), (x1, 0, z1), (x1, 0, z0), (x0, 0, z0)], floor)
+    quad(stage, f"{g}/Ceiling", [(x0, h, z0), (x1, h, z0), (x1, h, z1), (x0, h, z1)], walls)
+    quad(stage, f"{g}/Back", [(x0 - e, -e, z0), (x1 + e, -e, z0), (x1 + e, h + e, z0),
+                              (x0 - e, h + e, z0)], walls)
+    quad(stage, f"{g}/Front", [(x1 + e, -e, z1), (x0 - e, -e, z1), (x0 - e, h + e, z1),
+                               (x1 + e, h + e, z1)], walls)
+    quad(stage, f"{g}/Left", [(x0, -e, z1 + e), (x0, -e, z0 - e), (x0, h + e, z0 - e),
+                              (x0, h + e, z1 + e)], walls)
+    quad(stage, f"{g}/Right", [(x1, -e, z0 - e), (x1, -e, z1 + e), (x1, h + e, z1 + e),
+                               (x1, h + e, z0 - e)], walls)
+
+
+def ceiling_light(stage, path: str, x: float, z: float) -> None:
+    """A 0.8 x 0.8 rect light just under the ceiling, facing down (above the cut: unseen)."""
+    light = UsdLux.RectLight.Define(stage, path)
+    light.CreateWidthAttr(0.8)
+    light.CreateHeightAttr(0.8)
+    light.CreateIntensityAttr(12.0)
+    light.CreateColorAttr(Gf.Vec3f(1.0, 0.9, 0.75))
+    place(light, (x, ROOM_HEIGHT - 0.01, z), (-90, 0, 0))
+
+
+def leak_camera(stage, resolution) -> UsdGeom.Camera:
+    """Straight down onto the 4 x 3 floor plan from 12 units up: the frame spans 3.9 x 2.9
+    units of floor (nothing outside the rooms is seen), and the near plane (LEAK_CUT under the
+    ceiling) cuts the ceiling away. From this high a wall hides little of the floor behind it
+    (a 2.5-unit wall 0.5 units off the axis hides 0.13 units)."""
+    height = 12.0
+    fov = 2 * math.degrees(math.atan(1.45 / height))
+    return camera(stage, "/World/Camera", (0, height, 0), (0, 0, 0), up=(0, 0, -1), fov_deg=fov,
+                  aspect=resolution[0] / resolution[1],
+                  clip=(height - ROOM_HEIGHT + LEAK_CUT, 100.0))
+
+
+def build_two_rooms(path: Path, resolution=(64, 48)) -> None:
+    """Two closed rooms (x in [-2, 0] and [0, 2]) sharing a wall LEAK_WALL thick at x = 0; a
+    ceiling light in the left room only. No path reaches the right room: its indirect (and
+    direct) light is exactly 0, so whatever a backend puts there is leak."""
+    stage = new_stage(path)
+    walls = material(stage, "Plaster", (0.7, 0.7, 0.7))
+    floor = material(stage, "Floor", (0.5, 0.45, 0.4))
+    g = "/World/Geometry"
+    leak_shell(stage, g, walls, floor)
+    e = LEAK_WALL
+    box(stage, f"{g}/SharedWall", (0, ROOM_HEIGHT / 2, 0), (e, ROOM_HEIGHT + 2 * e, 3.0 + 2 * e),
+        0.0, walls)
+    ceiling_light(stage, "/World/Lights/Panel", -1.0, 0.0)
+    cam = leak_camera(stage, resolution)
+    render_settings(stage, cam, resolution, effects=["ao", "direct", "indirect"], ao_radius=0.5)
+    stage.GetRootLayer().Save()
+
+
+def build_corridor_door(path: Path, resolution=(64, 48)) -> None:
+    """A lit room (x in [-1, 2], z in [-1.5, 0.5]) wrapped by an L-shaped corridor: one arm along
+    its front (z in [0.5, 1.5]), entered by a doorway (x in [1.1, 1.7], 2 units high) at its
+    right end, the other up its left side (x in [-2, -1]). Both walls are LEAK_WALL thick; a
+    ceiling light in the room only. The light through the doorway is real and fades down the
+    front arm; the side arm, around the corner, only receives what has bounced past it, so it is
+    dark behind a thin wall from the lit room."""
+    stage = new_stage(path)
+    walls = material(stage, "Plaster", (0.7, 0.7, 0.7))
+    floor = material(stage, "Floor", (0.5, 0.45, 0.4))
+    g = "/World/Geometry"
+    leak_shell(stage, g, walls, floor)
+    e, h = LEAK_WALL, ROOM_HEIGHT
+    front_z, side_x = 0.5, -1.0
+    door_x, door_h = (1.1, 1.7), 2.0
+    # The front wall (z = front_z) from the side wall to the right outer wall, with the doorway.
+    left = door_x[0] - (side_x - e / 2)
+    box(stage, f"{g}/FrontWallLeft", (side_x - e / 2 + left / 2, h / 2, front_z),
+        (left, h + 2 * e, e), 0.0, walls)
+    right = 2.0 + e - door_x[1]
+    box(stage, f"{g}/FrontWallRight", (door_x[1] + right / 2, h / 2, front_z),
+        (right, h + 2 * e, e), 0.0, walls)
+    lintel = h + e - door_h
+    box(stage, f"{g}/Lintel", (sum(door_x) / 2, door_h + lintel / 2, front_z),
+        (door_x[1] - door_x[0], lintel, e), 0.0, walls)
+    # The side wall (x = side_x) from the back outer wall to the front wall.
+    length = front_z + e / 2 - (-1.5 - e)
+    box(stage, f"{g}/SideWall", (side_x, h / 2, -1.5 - e + length / 2), (e, h + 2 * e, length),
+        0.0, walls)
+    ceiling_light(stage, "/World/Lights/Panel", 0.5, -0.5)
+    cam = leak_camera(stage, resolution)
+    render_settings(stage, cam, resolution, effects=["ao", "direct", "indirect"], ao_radius=0.5)
+    stage.GetRootLayer().Save()
+
+
 BUILDERS = {
     "cornell_box": build_cornell_box,
     "hallway": build_hallway,
@@ -462,6 +565,8 @@ BUILDERS = {
     "parallel_planes": build_parallel_planes,
     "hallway_walk": build_hallway_walk,
     "moving_occluder": build_moving_occluder,
+    "two_rooms": build_two_rooms,
+    "corridor_door": build_corridor_door,
 }
 
 

@@ -202,3 +202,107 @@ def test_hdr_flip_survives_black_and_uniform_references():
     assert np.all(M.flip_map(lit, lit, "hdr") == 0)        # uniform: start == stop exposure
     tiny = np.full((16, 16, 3), 1e-9)
     assert np.isfinite(M.flip_map(lit, tiny, "hdr")).all()
+
+
+# --------------------------------------------------------------------------------------------
+# Leak: indirect light on surfaces the reference sees dark
+# --------------------------------------------------------------------------------------------
+
+def _two_rooms(dark_value: float = 0.0, shape=(24, 32)):
+    """(reference indirect (h, w, 3), surfaces (h, w)): the left half lit at 1.0, the right half
+    at ``dark_value``, the top row background (black, not a surface)."""
+    h, w = shape
+    reference = np.zeros((h, w, 3))
+    reference[:, : w // 2] = 1.0
+    reference[:, w // 2:] = dark_value
+    surfaces = np.ones(shape, bool)
+    surfaces[0] = False
+    reference[0] = 0.0
+    return reference, surfaces
+
+
+def test_leak_is_the_mean_indirect_over_the_dark_room():
+    reference, surfaces = _two_rooms()
+    test = reference.copy()
+    test[1:, 16:] = (0.2, 0.25, 0.3)            # light leaked into the dark room, mean 0.25
+    test[0] = 5.0                               # the background is never part of the region
+    values = M.leak_metrics(test, reference, surfaces)
+    assert values["leak"] == pytest.approx(0.25, rel=1e-12)
+    # The reference's mean over the surfaces is 0.5 (half lit at 1, half at 0).
+    assert values["leak_rel"] == pytest.approx(0.25 / 0.5, rel=1e-12)
+    dark, mean = M.dark_region(reference, surfaces)
+    assert mean == pytest.approx(0.5, rel=1e-12)
+    # The room less its rim: column 16's neighbours in column 15 are lit.
+    np.testing.assert_array_equal(dark, surfaces & (np.arange(32) >= 17)[None, :])
+    # A backend that matches the reference leaks nothing.
+    assert M.leak_metrics(reference, reference, surfaces) == {"leak": 0.0, "leak_rel": 0.0}
+
+
+def test_dark_means_below_the_fraction_of_the_stage_mean():
+    # The surfaces' mean is about 0.5 (a little more with the dim half's own light): a dim half
+    # just under 1 % of it is dark, just over is not.
+    for dim, dark in ((0.0049, True), (0.0052, False)):
+        reference, surfaces = _two_rooms(dim)
+        mean = reference[surfaces].mean()
+        assert (dim < M.LEAK_DARK_FRACTION * mean) == dark
+        assert (M.dark_region(reference, surfaces) is not None) == dark
+    # A backend that draws the dim half exactly leaks less than the fraction of the mean, so a
+    # leak_rel above it cannot be real light.
+    reference, surfaces = _two_rooms(0.0049)
+    assert M.leak_metrics(reference, reference, surfaces)["leak_rel"] < M.LEAK_DARK_FRACTION
+
+
+def test_no_rooms_no_leak():
+    lit = np.full((24, 32, 3), 0.7)
+    surfaces = np.ones((24, 32), bool)
+    assert M.leak_metrics(lit, lit, surfaces) == {}                  # nothing dark
+    black = np.zeros((24, 32, 3))
+    assert M.leak_metrics(lit, black, surfaces) == {}                # no indirect anywhere
+    reference, surfaces = _two_rooms()
+    assert M.leak_metrics(lit, reference, None) == {}                # no surfaces known
+    # A dark crease, not a room: under LEAK_MIN_PIXELS dark pixels, or under LEAK_MIN_SHARE of
+    # the surfaces (counted after the rim, see below).
+    crease = lit.copy()
+    crease[5:10, 5:11] = 0.0                                         # 3x4 without its rim
+    assert M.leak_metrics(lit, crease, surfaces) == {}
+    crease[5:11, 5:11] = 0.0                                         # 4x4
+    assert set(M.leak_metrics(lit, crease, surfaces)) == {"leak", "leak_rel"}
+    big = np.full((100, 100, 3), 0.7)
+    big[:11, :20] = 0.0                  # 10 x 19 = 190 of 10 000 (the image border is no rim)
+    assert M.leak_metrics(big, big, np.ones((100, 100), bool)) == {}
+    big[:11, :22] = 0.0                                              # 210: over 2 %
+    assert M.leak_metrics(big, big, np.ones((100, 100), bool))["leak"] == 0.0
+
+
+def test_a_lone_unlucky_pixel_is_no_room():
+    """A lit pixel whose few reference paths all missed (exactly 0) is not dark: the whole 3x3
+    neighbourhood must be. A background pixel (not a surface) does not count as lit."""
+    rng = np.random.default_rng(RNG_SEED)
+    lit = np.full((24, 32, 3), 0.5)
+    surfaces = np.ones((24, 32), bool)
+    holes = rng.random((24, 32)) < 0.1                      # 10 % zeros, scattered
+    holes[10:13, 10:13] = False
+    noisy = np.where(holes[..., None], 0.0, lit)
+    found = M.dark_region(noisy, surfaces, min_pixels=1, min_share=0.0)
+    assert found is None or not found[0][~holes].any()
+    patch = noisy.copy()
+    patch[10:13, 10:13] = 0.0
+    dark, _ = M.dark_region(patch, surfaces, min_pixels=1, min_share=0.0)
+    assert dark[11, 11]
+    edge = lit.copy()
+    edge[:, :16] = 0.0
+    surfaces[:, 16] = False                                  # a column of background
+    dark, _ = M.dark_region(edge, surfaces, min_pixels=1, min_share=0.0)
+    assert dark[5, 15] and not dark[5, 16] and not dark[5, 17]
+
+
+def test_leak_rejects_non_finite_and_mismatched_input():
+    reference, surfaces = _two_rooms()
+    bad = reference.copy()
+    bad[3, 20, 1] = np.nan
+    with pytest.raises(M.MetricError, match="NaN/Inf"):
+        M.leak_metrics(bad, reference, surfaces)
+    with pytest.raises(M.MetricError, match="NaN/Inf"):
+        M.leak_metrics(reference, bad, surfaces)
+    with pytest.raises(M.MetricError, match="does not match"):
+        M.leak_metrics(reference, reference, surfaces[:, :8])

@@ -569,3 +569,45 @@ def test_unknown_reference_materials_is_one_line(usda, tmp_path, cli):
     code, _, err = cli("score", _panel_stage(usda, 1.0, 0.3), "--reference-materials", "shiny",
                        "--out", tmp_path)
     assert code == 2 and "--reference-materials" in err and "Traceback" not in err
+
+
+@needs_reference
+def test_two_rooms_scores_the_leak_of_every_backend_with_indirect_light(tmp_path):
+    """stages/two_rooms.usda: no path reaches the right room, so the reference's own leak (the
+    reference-noise row) is exactly 0 and the dark region is that room; every backend with an
+    indirect AOV gets a leak row, one without none. A render with light planted in the dark
+    room scores exactly that light."""
+    from gipipe.backends.base import RenderResult
+    from gipipe.render import read_result
+    from gipipe.score import leak_rows, read_regions
+
+    # The screen-space ones: cheap (the bake's lightmaps of these rooms take half a minute).
+    indirect = registered_backends(lambda b: b.screen_space and "indirect" in b.effects)
+    without = registered_backends(lambda b: b.screen_space and "indirect" not in b.effects)
+    assert indirect and without
+    out = tmp_path / "out"
+    code = main(["score", str(STAGES / "two_rooms.usda"), "--backends",
+                 ",".join(indirect + without[:1]), "--resolution", "16x12", "--spp", "8",
+                 "--no-flip", "--out", str(out)])
+    assert code in (0, 1)        # 1: some MSE not resolved at 8 spp
+    rows = read_metrics(out / "metrics.csv")
+    leak = {(r["backend"], r["metric"]): r for r in rows if r["region"] == M.DARK_REGION}
+    assert {b for b, _ in leak} == set(indirect) | {NOISE_BACKEND}
+    assert all(r["aov"] == "indirect" and np.isfinite(r["value"]) and r["value"] >= 0
+               for r in leak.values())
+    assert leak[(NOISE_BACKEND, "leak")]["value"] == 0.0
+    assert leak[(NOISE_BACKEND, "leak_rel")]["value"] == 0.0
+
+    reference = read_result(out / "two_rooms" / "reference" / "default")
+    twin = read_result(out / "two_rooms" / NOISE_BACKEND / "default")
+    mean = RenderResult.mean_of(reference, twin)
+    surfaces = read_regions(out, "two_rooms")["surfaces"]
+    dark, _ = M.dark_region(mean.aovs["indirect"].data, surfaces)
+    # The dark region is the right room (the image's right half: +x is to the right).
+    assert not dark[:, :8].any() and dark[:, 9:].sum() >= 0.9 * surfaces[:, 9:].sum()
+    planted = mean.aovs["indirect"].data.copy()
+    planted[dark] += np.float32(0.125)
+    found = {r["metric"]: r for r in leak_rows(planted, mean.aovs["indirect"].data, surfaces,
+                                                mean.halves)}
+    assert found["leak"]["value"] == pytest.approx(0.125, rel=1e-6)
+    assert found["leak"]["noise_band"] == 0.0       # both halves see the same dark room
