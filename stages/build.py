@@ -38,12 +38,15 @@ PARALLEL_GAP = 1.0         # h
 PARALLEL_RADIUS = 2.0      # R = 2h -> AO = 0.25
 SHOT_FRAMES = 16           # the shots' length: enough consecutive pairs for flicker, fast tests
 # The leak stages (two_rooms, corridor_door): a 4 x 3 unit floor plan, rooms 2.5 high, seen from
-# straight above with the near clipping plane cutting the ceiling away, so the rooms stay closed
-# for every ray but the camera's. The shared wall is LEAK_WALL = PROBE_SPACING / 20 thick: a
-# probe grid of that spacing has probes on both sides of it (or inside it) whose interpolation
-# carries the lit room's light into the dark one.
-PROBE_SPACING = 1.0        # world units: the probe spacing the leak stages are designed for
-LEAK_WALL = PROBE_SPACING / 20
+# straight above with the near plane cutting the ceiling away, so the rooms stay closed for
+# every ray but the camera's. Their inner walls are LEAK_WALL thick: 1/20 of the spacing of the
+# probes backend's default grid, which divides the static bounds' longest axis (the 4-unit plan
+# plus the outer walls' overlap of one wall thickness each side) into PROBES_PER_AXIS cells:
+# 4 / (20 * 8 - 2) = 0.0253 units in a 0.506-unit spacing, with the wall at x = 0 on a cell
+# boundary, midway between two probe columns (the grid puts probes at cell centres). A probe
+# grid's interpolation then carries the lit room's light into the dark one.
+PROBES_PER_AXIS = 8        # the probes backend's default probes_per_axis
+LEAK_WALL = 4.0 / (20 * PROBES_PER_AXIS - 2)
 ROOM_HEIGHT = 2.5
 LEAK_CUT = 0.05            # the near plane cuts the walls this far below the ceiling
 
