@@ -380,7 +380,7 @@ LEAK_DARK_FRACTION = 0.01
 LEAK_MIN_PIXELS = 16          # a 4x4 patch: fewer is no room, and its mean is noise
 LEAK_MIN_SHARE = 0.02         # of the surfaces pixels
 DARK_REGION = "dark"          # the region name of the leak rows in metrics.csv
-DARK_NEIGHBOURHOOD_PX = 3     # a dark pixel's whole 3x3 neighbourhood is dark (`dark_region`)
+DARK_NEIGHBOURHOOD_PX = 3     # a dark pixel's 3x3 neighbourhood is dark on average (`dark_region`)
 
 
 def _channel_mean(image: np.ndarray) -> np.ndarray:
@@ -398,8 +398,7 @@ def dark_region(reference, surfaces, fraction: float = LEAK_DARK_FRACTION,
     reference: (h, w, 3) indirect radiance (the mean reference); surfaces: (h, w) bool, the
     pixels that see non-emitting geometry (never the background, which is black in every
     backend). A pixel is dark when the mean over its channels is below ``fraction`` of the
-    channel mean over the surfaces, and so is that of every surface pixel in its 3x3
-    neighbourhood. None when the surfaces receive no indirect light at all
+    channel mean over the surfaces, averaged over the surface pixels of its 3x3 neighbourhood. None when the surfaces receive no indirect light at all
     (nothing is darker than anything else), or the dark region holds fewer than ``min_pixels``
     pixels or ``min_share`` of the surfaces. A 3x3 patch of lit pixels whose few paths all
     missed at this spp still counts as dark, a bias the reference-noise row's leak bounds.
@@ -412,17 +411,21 @@ def dark_region(reference, surfaces, fraction: float = LEAK_DARK_FRACTION,
         raise MetricError(f"surfaces {m.shape} does not match the image {y.shape[:2]}")
     if not m.any():
         return None
-    from scipy.ndimage import maximum_filter
+    from scipy.ndimage import uniform_filter
 
     level = _channel_mean(y)
     mean = float(level[m].mean())
     if not mean > 0:
         return None
-    # Dark when the pixel and every surface pixel among its 8 neighbours are: a lit pixel whose
+    # Dark when the mean over the surface pixels of its 3x3 neighbourhood is: a lit pixel whose
     # few paths all missed at a low spp is no room (the Cornell box's 4-spp reference has 6.2 %
-    # of its surfaces at exactly 0, never 3x3 of them), and a room loses one pixel at its rim.
-    neighbourhood = maximum_filter(np.where(m, level, 0.0), size=DARK_NEIGHBOURHOOD_PX,
-                                   mode="constant", cval=0.0)
+    # of its surfaces at exactly 0, never 3x3 of them), a lone firefly in a dark room (a rare
+    # path, up to 9x the threshold) does not light its neighbours, and a room loses the pixels
+    # of its rim that border a lit one.
+    size = DARK_NEIGHBOURHOOD_PX
+    weight = uniform_filter(m.astype(np.float64), size=size, mode="constant", cval=0.0)
+    total = uniform_filter(np.where(m, level, 0.0), size=size, mode="constant", cval=0.0)
+    neighbourhood = total / np.maximum(weight, 1e-12)
     dark = m & (neighbourhood < fraction * mean)
     count = int(np.count_nonzero(dark))
     if count < min_pixels or count < min_share * np.count_nonzero(m):

@@ -524,20 +524,21 @@ def build_two_rooms(path: Path, resolution=(64, 48)) -> None:
 
 
 def build_corridor_door(path: Path, resolution=(64, 48)) -> None:
-    """A lit room (x in [-1, 2], z in [-1.5, 0.5]) wrapped by an L-shaped corridor: one arm along
-    its front (z in [0.5, 1.5]), entered by a doorway (x in [1.1, 1.7], 2 units high) at its
-    right end, the other up its left side (x in [-2, -1]). Both walls are LEAK_WALL thick; a
+    """A lit room (x in [-0.75, 2], z in [-1.5, 0.5]) wrapped by an L-shaped corridor: one arm along
+    its front (z in [0.5, 1.5]), entered by a doorway (x in [1.3, 1.7], 1.6 units high) at its
+    right end, the other up its left side (x in [-2, -0.75]). Both walls are LEAK_WALL thick; a
     ceiling light in the room only. The light through the doorway is real and fades down the
     front arm; the side arm, around the corner, only receives what has bounced past it, so it is
-    dark behind a thin wall from the lit room."""
+    dark behind a thin wall from the lit room. That wall (x = -0.75) lies 0.009 units from a
+    column of the probes backend's default grid (x = -0.759): its probes sit in the wall."""
     stage = new_stage(path)
     walls = material(stage, "Plaster", (0.7, 0.7, 0.7))
     floor = material(stage, "Floor", (0.5, 0.45, 0.4))
     g = "/World/Geometry"
     leak_shell(stage, g, walls, floor)
     e, h = LEAK_WALL, ROOM_HEIGHT
-    front_z, side_x = 0.5, -1.0
-    door_x, door_h = (1.1, 1.7), 2.0
+    front_z, side_x = 0.5, -0.75
+    door_x, door_h = (1.3, 1.7), 1.6
     # The front wall (z = front_z) from the side wall to the right outer wall, with the doorway.
     left = door_x[0] - (side_x - e / 2)
     box(stage, f"{g}/FrontWallLeft", (side_x - e / 2 + left / 2, h / 2, front_z),

@@ -289,6 +289,13 @@ def test_a_lone_unlucky_pixel_is_no_room():
     patch[10:13, 10:13] = 0.0
     dark, _ = M.dark_region(patch, surfaces, min_pixels=1, min_share=0.0)
     assert dark[11, 11]
+    # A firefly in a dark room (a rare path, 5x the threshold) leaves its neighbours dark.
+    room = np.zeros((24, 32, 3))
+    room[:, :8] = 1.0
+    mean = room.mean()
+    room[12, 20] = 5 * M.LEAK_DARK_FRACTION * mean
+    dark, _ = M.dark_region(room, surfaces, min_pixels=1, min_share=0.0)
+    assert dark[11:14, 19:22].all()
     edge = lit.copy()
     edge[:, :16] = 0.0
     surfaces[:, 16] = False                                  # a column of background
