@@ -134,13 +134,17 @@ def configure(stage: Path = StageArg,
 def preview(stage: Path = StageArg,
             out: Path = typer.Option(..., "--out", help="PNG file to write."),
             camera: Optional[str] = CameraOpt, time: Optional[float] = TimeOpt,
-            size: str = typer.Option("960x720", "--size", help="Picture size WxH in pixels.")):
+            size: str = typer.Option("960x720", "--size", help="Picture size WxH in pixels."),
+            probes: bool = typer.Option(False, "--probes", help="Bake the probe grid (the "
+                                        "backend that bakes one, its default preset) and draw "
+                                        "it: valid probes as spheres shaded by their "
+                                        "irradiance, invalid ones as red crosses.")):
     """An overview picture: geometry seen from outside the camera, its frustum, light gizmos,
     back-facing (orange) and flipped-normal (magenta) triangles."""
     from gipipe.preview import preview_stage
 
     written = preview_stage(stage, out, window_size=parse_resolution(size), time=time,
-                            camera=camera)
+                            camera=camera, probes=probes)
     typer.echo(str(written))
 
 
