@@ -28,7 +28,7 @@ metric             definition (means over pixels and channels)               bet
                    for radiance
 ``leak``           indirect light on surfaces the reference sees dark:       lower
                    mean(x) over `dark_region` (radiance units)
-``leak_rel``       ``leak`` / the reference's mean indirect over the         lower
+``leak_rel``       ``leak`` / the reference's mean received light over the   lower
                    surfaces; below `LEAK_DARK_FRACTION` for any backend
                    that puts no light where the reference has none
 =================  ========================================================  ===============
@@ -369,13 +369,15 @@ def flip_statistics(error: np.ndarray, mask=None) -> dict[str, float]:
 #
 # Approximations that interpolate light through space (probe grids, voxel cones, screen-space
 # gathers across a thin wall) put light on surfaces that no path reaches. The dark region is
-# where the reference's indirect is below LEAK_DARK_FRACTION of its mean over the surfaces; the
-# leak is the test's mean indirect there. 1 % is far below what a viewer reads as lit (6.6 stops
-# under the mean) yet far above the float noise of a truly black pixel (exactly 0 in the
-# reference when no path reaches a light), and it bounds what real light can contribute: a
-# backend that matches the reference has leak_rel below the fraction, so a leak_rel above it
-# cannot be real light. A stage "has rooms" when that region is a room's worth of pixels, not
-# a few crease pixels: at least LEAK_MIN_PIXELS and LEAK_MIN_SHARE of the surfaces.
+# where the light the reference's surfaces receive (direct + indirect) is below
+# LEAK_DARK_FRACTION of its mean over the surfaces; the leak is the test's mean indirect there.
+# Received light rather than indirect alone: a sunlit plane with nothing to bounce light onto it
+# has no indirect light, but it is not a dark room. 1 % is far below what a viewer reads as lit
+# (6.6 stops under the mean) yet far above the reference's value where no path reaches a light
+# (exactly 0), and it bounds what real light can contribute: a backend that matches the
+# reference has leak_rel below the fraction, so a leak_rel above it cannot be real light. A
+# stage "has rooms" when that region is a room's worth of pixels, not a few crease pixels: at
+# least LEAK_MIN_PIXELS and LEAK_MIN_SHARE of the surfaces.
 LEAK_DARK_FRACTION = 0.01
 LEAK_MIN_PIXELS = 16          # a 4x4 patch: fewer is no room, and its mean is noise
 LEAK_MIN_SHARE = 0.02         # of the surfaces pixels
@@ -392,13 +394,14 @@ def _channel_mean(image: np.ndarray) -> np.ndarray:
 def dark_region(reference, surfaces, fraction: float = LEAK_DARK_FRACTION,
                 min_pixels: int = LEAK_MIN_PIXELS,
                 min_share: float = LEAK_MIN_SHARE) -> tuple[np.ndarray, float] | None:
-    """((h, w) bool dark mask, the reference's mean indirect over ``surfaces``), or None when
-    the stage has no rooms to measure a leak in.
+    """((h, w) bool dark mask, the reference's mean received light over ``surfaces``), or None
+    when the stage has no rooms to measure a leak in.
 
-    reference: (h, w, 3) indirect radiance (the mean reference); surfaces: (h, w) bool, the
-    pixels that see non-emitting geometry (never the background, which is black in every
-    backend). A pixel is dark when the mean over its channels is below ``fraction`` of the
-    channel mean over the surfaces, averaged over the surface pixels of its 3x3 neighbourhood. None when the surfaces receive no indirect light at all
+    reference: (h, w, 3) the light the mean reference's surfaces receive, direct + indirect
+    radiance (or (h, w)); surfaces: (h, w) bool, the pixels that see non-emitting geometry (never
+    the background, which is black in every backend). A pixel is dark when that light, the mean
+    of its channels averaged over the surface pixels of its 3x3 neighbourhood, is below
+    ``fraction`` of its mean over the surfaces. None when the surfaces receive no light at all
     (nothing is darker than anything else), or the dark region holds fewer than ``min_pixels``
     pixels or ``min_share`` of the surfaces. A 3x3 patch of lit pixels whose few paths all
     missed at this spp still counts as dark, a bias the reference-noise row's leak bounds.
@@ -434,10 +437,11 @@ def dark_region(reference, surfaces, fraction: float = LEAK_DARK_FRACTION,
 
 
 def leak_metrics(test, reference, surfaces, **region) -> dict[str, float]:
-    """{"leak", "leak_rel"} of ``test`` against ``reference`` (both (h, w, 3) indirect
-    radiance): the test's mean over the pixels and channels of `dark_region`, and that divided
-    by the reference's mean over ``surfaces``; {} when the stage has no dark region.
-    ``region``: `dark_region`'s thresholds."""
+    """{"leak", "leak_rel"}: the mean of ``test`` ((h, w, 3) indirect radiance) over the pixels
+    and channels of `dark_region` of ``reference`` (the light the reference's surfaces receive,
+    direct + indirect, the same shape), and that divided by the reference's mean over
+    ``surfaces``; {} when the stage has no dark region. ``region``: `dark_region`'s
+    thresholds."""
     x, y, _ = _pair(test, reference)
     found = dark_region(y, surfaces, **region)
     if found is None:

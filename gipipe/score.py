@@ -166,22 +166,30 @@ def score_aovs(test: RenderResult, reference: RenderResult, regions: dict, folde
                                             - _finite_metric(metric, halves[1][region][metric]))
                 rows.append(row)
         if aov == LEAK_AOV:
-            rows += leak_rows(x, y, surfaces, reference.halves)
+            rows += leak_rows(x, reference, surfaces)
         if folder is not None:
             write_error_maps(folder, aov, x, y, flip_error)
     return rows
 
 
-def leak_rows(test: np.ndarray, reference: np.ndarray, surfaces, halves=None) -> list[dict]:
+def received_light(reference: RenderResult) -> np.ndarray:
+    """(h, w, 3) the light ``reference``'s surfaces receive: its direct plus indirect radiance
+    (the AOVs of the two it has)."""
+    parts = [reference.aovs[a].data for a in ("direct", LEAK_AOV) if a in reference.aovs]
+    return parts[0] if len(parts) == 1 else parts[0] + parts[1]
+
+
+def leak_rows(test: np.ndarray, reference: RenderResult, surfaces) -> list[dict]:
     """The ``leak`` and ``leak_rel`` rows (region `metrics.DARK_REGION`) of an indirect image
     against the (mean) reference, none when the stage has no dark region
-    (`gipipe.metrics.dark_region`). With the reference's ``halves``, each row's ``noise_band``
-    is the same metric with the dark region taken from each half alone, differenced: how much
-    the reference's noise moves the region's edge."""
-    values = M.leak_metrics(test, reference, surfaces)
+    (`gipipe.metrics.dark_region`, of `received_light`). With the reference's ``halves``, each
+    row's ``noise_band`` is the same metric with the dark region taken from each half alone,
+    differenced: how much the reference's noise moves the region's edge."""
+    values = M.leak_metrics(test, received_light(reference), surfaces)
+    halves = reference.halves
     bands = None
     if halves is not None and all(LEAK_AOV in h.aovs for h in halves):
-        bands = [M.leak_metrics(test, h.aovs[LEAK_AOV].data, surfaces) for h in halves]
+        bands = [M.leak_metrics(test, received_light(h), surfaces) for h in halves]
     rows = []
     for metric, value in values.items():
         row = {"aov": LEAK_AOV, "region": M.DARK_REGION, "metric": metric, "value": value}

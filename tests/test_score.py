@@ -602,12 +602,11 @@ def test_two_rooms_scores_the_leak_of_every_backend_with_indirect_light(tmp_path
     twin = read_result(out / "two_rooms" / NOISE_BACKEND / "default")
     mean = RenderResult.mean_of(reference, twin)
     surfaces = read_regions(out, "two_rooms")["surfaces"]
-    dark, _ = M.dark_region(mean.aovs["indirect"].data, surfaces)
+    dark, _ = M.dark_region(mean.aovs["direct"].data + mean.aovs["indirect"].data, surfaces)
     # The dark region is the right room (the image's right half: +x is to the right).
     assert not dark[:, :8].any() and dark[:, 9:].sum() >= 0.9 * surfaces[:, 9:].sum()
     planted = mean.aovs["indirect"].data.copy()
     planted[dark] += np.float32(0.125)
-    found = {r["metric"]: r for r in leak_rows(planted, mean.aovs["indirect"].data, surfaces,
-                                                mean.halves)}
+    found = {r["metric"]: r for r in leak_rows(planted, mean, surfaces)}
     assert found["leak"]["value"] == pytest.approx(0.125, rel=1e-6)
     assert found["leak"]["noise_band"] == 0.0       # both halves see the same dark room

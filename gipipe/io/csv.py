@@ -8,7 +8,8 @@ backend, preset            who produced the image (``reference-noise``: the refe
                            an independent render of itself, its noise floor)
 aov                        ``ao``, ``direct``, ``indirect``, ``emission``, ``beauty``
 region                     ``all`` pixels, ``surfaces`` (no background, emitter or light shape),
-                           or ``edges`` (a band around depth discontinuities)
+                           ``edges`` (a band around depth discontinuities), or ``dark`` (the
+                           ``leak`` rows: surfaces the reference sees dark, `gipipe.metrics`)
 metric, value              see `gipipe.metrics` (value is a float; never NaN/Inf in a score);
                            ``mse_debiased``, ``mse_stderr``: MSE minus the reference's noise,
                            and its standard error
@@ -24,8 +25,8 @@ gipipe_version             version that wrote the row
 resolved                   ``true`` when the reference's noise moves the error by under 10 %
                            (MSE: mse_stderr < 0.1 mse_debiased, inherited by RMSE/PSNR; band
                            metrics: noise_band < 0.1 error); empty for noise rows
-noise_band                 relmse/smape/ssim/flip rows: |metric vs reference 1 - metric vs
-                           reference 2| (empty elsewhere)
+noise_band                 relmse/smape/ssim/flip/leak rows: |metric vs reference 1 - metric
+                           vs reference 2| (empty elsewhere)
 schema                     `SCHEMA` of the file (3 adds ``frame`` and the flicker rows; 2 adds
                            region ``surfaces``, the debiased MSE rows, noise_band and this
                            column; 1 had none of them)
