@@ -12,6 +12,12 @@ is a tie (`gipipe.score.ranking_text`). The ``surfaces`` tables are the score's
 ``rankings.csv`` as written (its Sidak family: every row of the file); the ``edges`` tables rank
 the same images over the edge band (`gipipe.score.stage_rankings`), decided as a family of
 their own. The prose around the markers (what fails and why) is written by hand.
+
+    .venv/bin/python scripts/hard_cases_table.py --leak [--out out/leak] [--spp 256]
+
+scores the leak stages (``LEAK_STAGES``: closed rooms, one dark) with every backend instead and
+replaces what lies between ``<!-- leak-table:begin -->`` and ``<!-- leak-table:end -->`` with
+their ``leak`` rows (docs/scoring.md, "Leak") beside each backend's indirect error and costs.
 """
 from __future__ import annotations
 
@@ -31,8 +37,10 @@ import gipipe  # noqa: E402,F401
 from gipipe.io.exr import read_layers  # noqa: E402
 
 STAGES = ROOT / "stages" / "hard"
+LEAK_STAGES = (ROOT / "stages" / "two_rooms.usda", ROOT / "stages" / "corridor_door.usda")
 DOC = ROOT / "docs" / "hard-cases.md"
 BEGIN, END = "<!-- hard-cases-table:begin -->", "<!-- hard-cases-table:end -->"
+LEAK_BEGIN, LEAK_END = "<!-- leak-table:begin -->", "<!-- leak-table:end -->"
 # (aov, region): the tables, in this order
 TABLES = [("ao", "surfaces"), ("ao", "edges"), ("direct", "surfaces"), ("indirect", "surfaces"),
           ("beauty", "surfaces"), ("beauty", "edges")]
@@ -40,8 +48,8 @@ TITLES = {"surfaces": "surfaces (no background, no emitter)",
           "edges": "3-pixel band around depth discontinuities"}
 
 
-def run_score(out: Path, spp: int, backends: str | None) -> None:
-    cmd = [sys.executable, "-m", "gipipe", "score", str(STAGES), "--out", str(out),
+def run_score(out: Path, spp: int, backends: str | None, stages=(STAGES,)) -> None:
+    cmd = [sys.executable, "-m", "gipipe", "score", *map(str, stages), "--out", str(out),
            "--spp", str(spp)]
     if backends:
         cmd += ["--backends", backends]
@@ -135,13 +143,59 @@ def tables(rankings: list[dict], verdicts: dict) -> str:
     return "\n".join(lines)
 
 
-def write_doc(text: str) -> None:
-    doc = DOC.read_text() if DOC.exists() else f"# Hard cases\n\n{BEGIN}\n{END}\n"
-    if BEGIN not in doc or END not in doc:
-        doc += f"\n{BEGIN}\n{END}\n"
-    head, rest = doc.split(BEGIN, 1)
-    _, tail = rest.split(END, 1)
-    DOC.write_text(f"{head}{BEGIN}\n{text}\n{END}{tail}")
+def leak_table(out: Path) -> str:
+    """The leak rows of OUT's metrics.csv: per stage and run, leak and leak_rel (+- their noise
+    band), the indirect debiased MSE over the surfaces, time per frame and one-off bake."""
+    from gipipe.io.csv import read_metrics
+    from gipipe.metrics import DARK_REGION, LEAK_DARK_FRACTION
+
+    rows = read_metrics(out / "metrics.csv")
+    runs = sorted({(r["stage"], r["backend"], r["preset"]) for r in rows})
+    value = {(r["stage"], r["backend"], r["preset"], r["region"], r["aov"], r["metric"]): r
+             for r in rows}
+    size = sorted({f"{r['width']}x{r['height']}" for r in rows})
+    leaking = {r["backend"] for r in rows if r["region"] == DARK_REGION}
+    without = sorted({r["backend"] for r in rows} - leaking)
+    spp = sorted({str(r["reference_spp"]) for r in rows if r["reference_spp"]})
+    lines = [f"Reference: `gipipe score {' '.join(p.relative_to(ROOT).as_posix() for p in LEAK_STAGES)}"
+             f" --spp {', '.join(spp)}` at {', '.join(size)} (`scripts/hard_cases_table.py "
+             "--leak`; default presets). `leak`: the backend's mean indirect radiance over the "
+             "surfaces the reference sees dark (received light under "
+             f"{LEAK_DARK_FRACTION * 100:g} % of the stage's mean), `leak_rel` that over the "
+             "stage's mean received light (a backend that matches the reference stays under "
+             f"{LEAK_DARK_FRACTION:g}), each +- its noise band; `reference-noise`: the second "
+             "reference over the first one's dark region, the floor at this spp. No indirect "
+             f"AOV, so no leak row: {', '.join(without) or 'none'}.", "",
+             "| stage | backend/preset | leak | leak_rel | indirect MSE (surfaces) | ms per "
+             "frame | bake ms |", "|---|---|---|---|---|---|---|"]
+
+    def cell(row) -> str:
+        if row is None:
+            return "-"
+        band = row.get("noise_band")
+        return f"{row['value']:.3g}" + ("" if band is None else f" +- {band:.2g}")
+
+    for stage, backend, preset in runs:
+        key = (stage, backend, preset, DARK_REGION, "indirect")
+        leak, rel = value.get((*key, "leak")), value.get((*key, "leak_rel"))
+        if leak is None:
+            continue
+        mse = value.get((stage, backend, preset, "surfaces", "indirect", "mse_debiased"))
+        time_ms = "-" if leak["time_ms"] is None else f"{leak['time_ms']:.0f}"
+        bake_ms = "-" if not leak["bake_ms"] else f"{leak['bake_ms']:.0f}"
+        lines.append(f"| {stage} | {backend}/{preset} | {cell(leak)} | {cell(rel)} | "
+                     f"{'-' if mse is None else format(mse['value'], '.3g')} | {time_ms} | "
+                     f"{bake_ms} |")
+    return "\n".join(lines)
+
+
+def write_doc(text: str, begin: str = BEGIN, end: str = END) -> None:
+    doc = DOC.read_text() if DOC.exists() else f"# Hard cases\n\n{begin}\n{end}\n"
+    if begin not in doc or end not in doc:
+        doc += f"\n{begin}\n{end}\n"
+    head, rest = doc.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    DOC.write_text(f"{head}{begin}\n{text}\n{end}{tail}")
 
 
 def main(argv=None) -> int:
@@ -150,7 +204,18 @@ def main(argv=None) -> int:
     parser.add_argument("--spp", type=int, default=512)
     parser.add_argument("--backends", default=None, help="comma-separated (default: all)")
     parser.add_argument("--no-render", action="store_true", help="tabulate OUT as it is")
+    parser.add_argument("--leak", action="store_true",
+                        help="score and tabulate the leak stages instead (default OUT out/leak)")
     args = parser.parse_args(argv)
+    if args.leak:
+        out = ROOT / "out" / "leak" if args.out == parser.get_default("out") else args.out
+        if not args.no_render:
+            run_score(out, args.spp, args.backends, LEAK_STAGES)
+        text = leak_table(out)
+        write_doc(text, LEAK_BEGIN, LEAK_END)
+        print(text)
+        print(f"wrote {DOC}")
+        return 0
     if not args.no_render:
         run_score(args.out, args.spp, args.backends)
     surfaces = [r for r in read_rankings(args.out) if r["region"] == "surfaces"]
