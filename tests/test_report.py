@@ -558,3 +558,49 @@ def test_the_report_shows_the_scene_warnings_in_the_stage_section(browser, warne
         assert not errors, errors
     finally:
         page.close()
+
+
+@pytest.fixture(scope="module")
+def leak_dir(tmp_path_factory):
+    """stages/two_rooms.usda scored by the screen-space backends with an indirect AOV, then
+    reported: its indirect AOV has leak rows (docs/scoring.md, "Leak")."""
+    from conftest import registered_backends
+
+    backends = registered_backends(lambda b: b.screen_space and "indirect" in b.effects)
+    out = tmp_path_factory.mktemp("leak")
+    code = main(["score", str(ROOT / "stages" / "two_rooms.usda"), "--backends",
+                 ",".join(backends), "--resolution", "16x12", "--spp", "8", "--no-flip",
+                 "--out", str(out)])
+    assert code in (0, 1)        # 1: some MSE not resolved at 8 spp
+    assert main(["report", str(out)]) == 0
+    return out
+
+
+@needs_browser
+@needs_reference
+def test_the_indirect_ranking_shows_each_runs_leak(browser, leak_dir):
+    rows = read_metrics(leak_dir / "metrics.csv")
+    leak = {f"{r['backend']}/{r['preset']}": r["value"] for r in rows
+            if r["region"] == "dark" and r["metric"] == "leak_rel" and r["backend"] != NOISE_BACKEND}
+    assert leak
+    page = Page(browser, leak_dir)
+    try:
+        page.page.locator("section.stage[data-stage='two_rooms']").scroll_into_view_if_needed()
+        page.page.wait_for_selector("table.ranking[data-stage='two_rooms'][data-aov='indirect']")
+        shown = page.js("""() => {
+            const t = document.querySelector("table.ranking[data-stage='two_rooms'][data-aov='indirect']");
+            const heads = Array.from(t.querySelectorAll('thead th')).map(h => h.textContent);
+            const column = heads.indexOf('leak_rel (dark)');
+            return [column, Array.from(t.querySelectorAll('tbody tr')).map(r =>
+                [r.dataset.run, column < 0 ? null : Number(r.cells[column].dataset.sort)])];
+        }""")
+        column, values = shown
+        assert column >= 0
+        assert dict(values) == pytest.approx(leak)
+        # AOVs without leak rows get no such column.
+        ao_heads = page.js("""() => Array.from(document.querySelectorAll(
+            "table.ranking[data-stage='two_rooms'][data-aov='ao'] thead th")).map(h => h.textContent)""")
+        assert ao_heads and "leak_rel (dark)" not in ao_heads
+        assert not [m for m in page.messages if m.startswith(("error", "pageerror"))]
+    finally:
+        page.close()

@@ -238,6 +238,10 @@ function rankingTable(stage, aov, runsByLabel) {
     for (const m of ["mse", "relmse", "flip_ldr", "flip_hdr", "ssim", "psnr"])
       if (m in all && !metricNames.includes(m) && m !== rankMetric) metricNames.push(m);
   }
+  // The leak (docs/scoring.md, "Leak") has its own region, the surfaces the reference sees
+  // dark: a column of its own, named with its region, on a stage that has one.
+  const leakOf = (run) => ((((run || {}).metrics || {})[aov] || {}).dark || {}).leak_rel;
+  const hasLeak = stage.runs.some((run) => leakOf(run) !== undefined);
   // The standard error and the pairwise verdicts exist only when the score computed them.
   const hasStderr = ranking.some((e) => e.stderr !== null && e.stderr !== undefined);
   const hasNext = ranking.some((e) => e.next);
@@ -247,6 +251,7 @@ function rankingTable(stage, aov, runsByLabel) {
   headers.push({ label: "resolved", left: true });
   if (hasNext) headers.push({ label: "vs next", left: true, title: "rankings.csv: < decided, ~ tie" });
   metricNames.forEach((m) => headers.push({ label: m }));
+  if (hasLeak) headers.push({ label: "leak_rel (dark)", title: "indirect light on surfaces the reference sees dark, over the stage's mean received light" });
   headers.push({ label: "time ms" }, { label: "bake ms" }, { label: "" });
   const rows = ranking.map((entry) => {
     const label = `${entry.backend}/${entry.preset}`;
@@ -257,6 +262,7 @@ function rankingTable(stage, aov, runsByLabel) {
     cells.push(cell(entry.confident === null ? null : String(entry.confident), { node: confidenceNode(entry) }));
     if (hasNext) cells.push(cell(entry.next ? `${entry.next.verdict} ${entry.next.z}` : null, { node: nextNode(entry) }));
     metricNames.forEach((m) => cells.push(cell(all[m] ?? null)));
+    if (hasLeak) cells.push(cell(leakOf(run) ?? null));
     cells.push(cell(run ? run.time_ms : null), cell(run ? run.bake_ms : null));
     cells.push(el("td", {}, el("button", { class: "view", type: "button", onclick: () => viewer.show({ stage: stage.name, aov, b: `${label}:image` }) }, "view")));
     return el("tr", { "data-run": label }, ...cells);
