@@ -386,9 +386,11 @@ DARK_NEIGHBOURHOOD_PX = 3     # a dark pixel's 3x3 neighbourhood is dark on aver
 
 
 def _channel_mean(image: np.ndarray) -> np.ndarray:
-    """(h, w) float64: the mean over channels of an (h, w) or (h, w, 3) image."""
-    a = np.asarray(image, np.float64)
-    return a if a.ndim == 2 else a.mean(axis=2)
+    """(h, w): the mean over channels of an (h, w) or (h, w, 3) image, in its own precision
+    (float32 for float32: the threshold it is compared with is 1 % of a mean)."""
+    if image.ndim == 2:
+        return image
+    return (image[..., 0] + image[..., 1] + image[..., 2]) / image.dtype.type(3)
 
 
 def dark_region(reference, surfaces, fraction: float = LEAK_DARK_FRACTION,
@@ -417,21 +419,27 @@ def dark_region(reference, surfaces, fraction: float = LEAK_DARK_FRACTION,
     from scipy.ndimage import uniform_filter
 
     level = _channel_mean(y)
-    mean = float(level[m].mean())
+    mean = float(level[m].mean(dtype=np.float64))
     if not mean > 0:
+        return None
+    needed = max(min_pixels, min_share * np.count_nonzero(m))
+    size = DARK_NEIGHBOURHOOD_PX
+    # A neighbourhood's mean is under the threshold only if one of its pixels is, and each such
+    # pixel is in size^2 neighbourhoods: with fewer than needed / size^2 of them no region can
+    # be big enough (a lit stage mostly stops here, before any filter).
+    if size * size * np.count_nonzero(m & (level < fraction * mean)) < needed:
         return None
     # Dark when the mean over the surface pixels of its 3x3 neighbourhood is: a lit pixel whose
     # few paths all missed at a low spp is no room (the Cornell box's 4-spp reference has 6.2 %
     # of its surfaces at exactly 0, never 3x3 of them), a lone firefly in a dark room (a rare
     # path, up to 9x the threshold) does not light its neighbours, and a room loses the pixels
     # of its rim that border a lit one.
-    size = DARK_NEIGHBOURHOOD_PX
-    weight = uniform_filter(m.astype(np.float64), size=size, mode="constant", cval=0.0)
-    total = uniform_filter(np.where(m, level, 0.0), size=size, mode="constant", cval=0.0)
-    neighbourhood = total / np.maximum(weight, 1e-12)
+    weight = uniform_filter(m.astype(level.dtype), size=size, mode="constant", cval=0.0)
+    total = uniform_filter(np.where(m, level, level.dtype.type(0)), size=size, mode="constant",
+                           cval=0.0)
+    neighbourhood = total / np.maximum(weight, level.dtype.type(1e-6))
     dark = m & (neighbourhood < fraction * mean)
-    count = int(np.count_nonzero(dark))
-    if count < min_pixels or count < min_share * np.count_nonzero(m):
+    if np.count_nonzero(dark) < needed:
         return None
     return dark, mean
 
