@@ -33,7 +33,9 @@ exposures taken from that mean over the ``surfaces`` region. Each AOV gets ``mse
 error is under `RESOLVED_REL_STDERR` of the debiased value (RMSE, PSNR and the debiased rows
 inherit it); relMSE, SMAPE, SSIM and FLIP rows carry a ``noise_band`` (the same metric against
 each reference alone) and are resolved when it is under that fraction of the error. The
-``reference-noise`` rows score the second render against the first. ``DIR/rankings.csv`` ranks
+``reference-noise`` rows score the second render against the first. On a stage with a dark room
+the indirect AOV also gets ``leak`` rows (region ``dark``, `leak_rows`: the light a backend puts
+where the reference has almost none, docs/scoring.md). ``DIR/rankings.csv`` ranks
 every pair of approximations per (stage, AOV, region) by the paired MSE difference and its
 standard error (`rank_pairs`, docs/scoring.md).
 
@@ -100,8 +102,8 @@ PSNR_CAP_DB = 100.0             # identical images: a finite stand-in for +inf (
 STAGE_SUFFIXES = (".usda", ".usdc", ".usd", ".usdz")
 REGIONS_FILE = "regions.exr"    # DIR/<stage>/regions.exr: the region masks of the stage
 LEAK_AOV = "indirect"           # the AOV the leak rows measure (gipipe.metrics.leak_metrics)
-# Part of every score job's key: a change to the dark region's rule rescored every job.
-LEAK_RULE = (M.LEAK_DARK_FRACTION, M.LEAK_MIN_PIXELS, M.LEAK_MIN_SHARE)
+# Part of every score job's key: a change to the dark region's rule rescores every job.
+LEAK_RULE = (M.LEAK_DARK_FRACTION, M.LEAK_MIN_PIXELS, M.LEAK_MIN_SHARE, M.DARK_NEIGHBOURHOOD_PX)
 
 
 # --------------------------------------------------------------------------------------------
