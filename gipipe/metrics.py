@@ -26,6 +26,11 @@ metric             definition (means over pixels and channels)               bet
                    ``_median``, ``_q3`` its weighted quartiles. mode
                    ``ldr`` for AO (display values in [0, 1]), ``hdr``
                    for radiance
+``leak``           indirect light on surfaces the reference sees dark:       lower
+                   mean(x) over `dark_region` (radiance units)
+``leak_rel``       ``leak`` / the reference's mean received light over the   lower
+                   surfaces; below `LEAK_DARK_FRACTION` for any backend
+                   that puts no light where the reference has none
 =================  ========================================================  ===============
 
 x is the test image, y the reference. The 0.01 terms keep relMSE and SMAPE finite in black
@@ -52,7 +57,7 @@ EPSILON = 0.01
 # FLIP's default viewing condition: a 0.7 m viewing distance from a 3840-pixel, 0.7 m wide
 # monitor (flip-evaluator's own default, 67 pixels per degree).
 FLIP_PIXELS_PER_DEGREE = 67.0
-LOWER_IS_BETTER = frozenset({"mse", "rmse", "relmse", "smape"})
+LOWER_IS_BETTER = frozenset({"mse", "rmse", "relmse", "smape", "leak", "leak_rel"})
 HIGHER_IS_BETTER = frozenset({"psnr", "ssim"})
 # Blender's render tests: a pixel "differs" above this (display-referred) difference ...
 BLENDER_PIXEL_THRESHOLD = 0.016
@@ -356,6 +361,102 @@ def flip_statistics(error: np.ndarray, mask=None) -> dict[str, float]:
     e = np.asarray(error) if mask is None else np.asarray(error)[np.asarray(mask, bool)]
     q1, median, q3 = _weighted_percentiles(e, (0.25, 0.5, 0.75))
     return {"mean": float(e.mean(dtype=np.float64)), "q1": q1, "median": median, "q3": q3}
+
+
+# --------------------------------------------------------------------------------------------
+# Leak: indirect light where the reference has (almost) none
+# --------------------------------------------------------------------------------------------
+#
+# Approximations that interpolate light through space (probe grids, voxel cones, screen-space
+# gathers across a thin wall) put light on surfaces that no path reaches. The dark region is
+# where the light the reference's surfaces receive (direct + indirect) is below
+# LEAK_DARK_FRACTION of its mean over the surfaces; the leak is the test's mean indirect there.
+# Received light rather than indirect alone: a sunlit plane with nothing to bounce light onto it
+# has no indirect light, but it is not a dark room. 1 % is far below what a viewer reads as lit
+# (6.6 stops under the mean) yet far above the reference's value where no path reaches a light
+# (exactly 0), and it bounds what real light can contribute: a backend that matches the
+# reference has leak_rel below the fraction, so a leak_rel above it cannot be real light. A
+# stage "has rooms" when that region is a room's worth of pixels, not a few crease pixels: at
+# least LEAK_MIN_PIXELS and LEAK_MIN_SHARE of the surfaces.
+LEAK_DARK_FRACTION = 0.01
+LEAK_MIN_PIXELS = 16          # a 4x4 patch: fewer is no room, and its mean is noise
+LEAK_MIN_SHARE = 0.02         # of the surfaces pixels
+DARK_REGION = "dark"          # the region name of the leak rows in metrics.csv
+DARK_NEIGHBOURHOOD_PX = 3     # a dark pixel's 3x3 neighbourhood is dark on average (`dark_region`)
+
+
+def _channel_mean(image: np.ndarray) -> np.ndarray:
+    """(h, w): the mean over channels of an (h, w) or (h, w, 3) image, in its own precision
+    (float32 for float32: the threshold it is compared with is 1 % of a mean)."""
+    if image.ndim == 2:
+        return image
+    return (image[..., 0] + image[..., 1] + image[..., 2]) / image.dtype.type(3)
+
+
+def dark_region(reference, surfaces, fraction: float = LEAK_DARK_FRACTION,
+                min_pixels: int = LEAK_MIN_PIXELS,
+                min_share: float = LEAK_MIN_SHARE) -> tuple[np.ndarray, float] | None:
+    """((h, w) bool dark mask, the reference's mean received light over ``surfaces``), or None
+    when the stage has no rooms to measure a leak in.
+
+    reference: (h, w, 3) the light the mean reference's surfaces receive, direct + indirect
+    radiance (or (h, w)); surfaces: (h, w) bool, the pixels that see non-emitting geometry (never
+    the background, which is black in every backend). A pixel is dark when that light, the mean
+    of its channels averaged over the surface pixels of its 3x3 neighbourhood, is below
+    ``fraction`` of its mean over the surfaces. None when the surfaces receive no light at all
+    (nothing is darker than anything else), or the dark region holds fewer than ``min_pixels``
+    pixels or ``min_share`` of the surfaces. A 3x3 patch of lit pixels whose few paths all
+    missed at this spp still counts as dark, a bias the reference-noise row's leak bounds.
+    """
+    y = _as_image("reference", reference)
+    if surfaces is None:
+        return None
+    m = np.asarray(surfaces, bool)
+    if m.shape != y.shape[:2]:
+        raise MetricError(f"surfaces {m.shape} does not match the image {y.shape[:2]}")
+    if not m.any():
+        return None
+    from scipy.ndimage import uniform_filter
+
+    level = _channel_mean(y)
+    mean = float(level[m].mean(dtype=np.float64))
+    if not mean > 0:
+        return None
+    needed = max(min_pixels, min_share * np.count_nonzero(m))
+    size = DARK_NEIGHBOURHOOD_PX
+    # A neighbourhood's mean is under the threshold only if one of its pixels is, and each such
+    # pixel is in size^2 neighbourhoods: with fewer than needed / size^2 of them no region can
+    # be big enough (a lit stage mostly stops here, before any filter).
+    if size * size * np.count_nonzero(m & (level < fraction * mean)) < needed:
+        return None
+    # Dark when the mean over the surface pixels of its 3x3 neighbourhood is: a lit pixel whose
+    # few paths all missed at a low spp is no room (the Cornell box's 4-spp reference has 6.2 %
+    # of its surfaces at exactly 0, never 3x3 of them), a lone firefly in a dark room (a rare
+    # path, up to 9x the threshold) does not light its neighbours, and a room loses the pixels
+    # of its rim that border a lit one.
+    weight = uniform_filter(m.astype(level.dtype), size=size, mode="constant", cval=0.0)
+    total = uniform_filter(np.where(m, level, level.dtype.type(0)), size=size, mode="constant",
+                           cval=0.0)
+    neighbourhood = total / np.maximum(weight, level.dtype.type(1e-6))
+    dark = m & (neighbourhood < fraction * mean)
+    if np.count_nonzero(dark) < needed:
+        return None
+    return dark, mean
+
+
+def leak_metrics(test, reference, surfaces, **region) -> dict[str, float]:
+    """{"leak", "leak_rel"}: the mean of ``test`` ((h, w, 3) indirect radiance) over the pixels
+    and channels of `dark_region` of ``reference`` (the light the reference's surfaces receive,
+    direct + indirect, the same shape), and that divided by the reference's mean over
+    ``surfaces``; {} when the stage has no dark region. ``region``: `dark_region`'s
+    thresholds."""
+    x, y, _ = _pair(test, reference)
+    found = dark_region(y, surfaces, **region)
+    if found is None:
+        return {}
+    dark, mean = found
+    value = _masked_mean(x, dark)
+    return {"leak": value, "leak_rel": value / mean}
 
 
 # --------------------------------------------------------------------------------------------

@@ -203,6 +203,16 @@ class ProbesBackend(Backend):
             raise BackendUnavailable(f"probes: {exc}; fix: pip install mitsuba") from None
         get_context()
 
+    def probe_view(self, scene, settings: ProbeSettings):
+        """The baked grid as `gipipe preview --probes` draws it (`gipipe.backends.probeview`):
+        positions, validity and the SH irradiance of direct plus indirect light."""
+        from gipipe.backends.mitsuba.probes import bake_probes
+        from gipipe.backends.probeview import ProbeView
+
+        field = bake_probes(scene, settings)
+        return ProbeView(field.grid.positions, field.valid,
+                         field.irradiance_direct + field.irradiance_indirect)
+
     def passes(self, scene, settings: ProbeSettings, plan) -> PassGraph:
         from gipipe.backends.gl.raster import gbuffer_pass, lighting_passes
 
