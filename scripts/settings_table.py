@@ -13,7 +13,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from gipipe.backends.registry import settings_markdown  # noqa: E402
+from gipipe.backends.base import settings_markdown  # noqa: E402
 
 DOC = ROOT / "docs" / "settings.md"
 

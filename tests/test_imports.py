@@ -32,8 +32,6 @@ KNOWN_LOOPS: list[frozenset[str]] = [
     # materials reads the scene model's records; the loader's parts build materials.
     frozenset({"materials", "scene", "scene.loader", "scene.bound_materials",
                "scene.light_prims"}),
-    # the registry's entries are Backends; base's preset resolution asks the registry.
-    frozenset({"backends.base", "backends.registry"}),
     # thesis borrows ssao's passes; ssao's thesis mode calls thesis' kernels.
     frozenset({"backends.gl.ssao", "backends.gl.thesis"}),
     # world flattens the model's records; Scene's world-space view calls world.
