@@ -32,8 +32,6 @@ KNOWN_LOOPS: list[frozenset[str]] = [
     # materials reads the scene model's records; the loader's parts build materials.
     frozenset({"materials", "scene", "scene.loader", "scene.bound_materials",
                "scene.light_prims"}),
-    # thesis borrows ssao's passes; ssao's thesis mode calls thesis' kernels.
-    frozenset({"backends.gl.ssao", "backends.gl.thesis"}),
     # world flattens the model's records; Scene's world-space view calls world.
     frozenset({"scene.model", "scene.world"}),
 ]

@@ -115,6 +115,14 @@ def draw(targets: Targets, program, outputs: list, inputs: dict, uniforms: dict)
     vao.render(moderngl.TRIANGLES, vertices=3)
 
 
+def ambient_of(targets: Targets, lighting):
+    """The raster pass' per-pixel dome ambient E(n) / pi (`DirectLighting.ambient`), or a
+    black texture without one."""
+    if lighting is None or lighting.ambient is None:
+        return targets.constant()
+    return lighting.ambient
+
+
 def geometry_aware_blur(targets: Targets, source, key, iterations: int, radius: int,
                         normal_threshold: float, depth_threshold: float, packed: bool):
     """``iterations`` x (horizontal + vertical) blur passes of ``source``; returns the result.

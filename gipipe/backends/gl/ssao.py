@@ -54,6 +54,7 @@ import numpy as np
 from gipipe.backends.base import (Backend, RenderResult, Settings, ao_radius_setting,
                                   frames_setting, setting, warmup_setting)
 from gipipe.backends.gl import blur as filters
+from gipipe.backends.gl.blur import ambient_of
 from gipipe.errors import GipipeError, SettingsError
 from gipipe.shot import frame_index
 
@@ -549,14 +550,6 @@ def blur_and_compose(targets, raw, key, gbuffer, lighting, settings, radius: flo
                         for name, texture in composed.items()})
     outputs["emission"] = (gbuffer.emission, slice(0, 3))
     return outputs, fused
-
-
-def ambient_of(targets, lighting):
-    """The raster pass' per-pixel dome ambient E(n) / pi (`DirectLighting.ambient`), or a
-    black texture without one."""
-    if lighting is None or lighting.ambient is None:
-        return targets.constant()
-    return lighting.ambient
 
 
 def composite(targets, gbuffer, lighting, effect, packed: bool, mode: str, aovs,

@@ -124,7 +124,6 @@ def thesis_passes(targets, gbuffer, lighting, settings, radius: float,
     The composition always runs: it brings the blurred AO back to full resolution.
     """
     from gipipe.backends.gl.context import load_program, timed
-    from gipipe.backends.gl.ssao import ambient_of
 
     ssdo = indirect_radius is not None
     fragment = "ssdo_thesis.frag.glsl" if ssdo else "ssao_thesis.frag.glsl"
@@ -138,7 +137,7 @@ def thesis_passes(targets, gbuffer, lighting, settings, radius: float,
         inputs.update(u_position=gbuffer.position, u_albedo=gbuffer.albedo,
                       u_direct=black if lighting is None else lighting.direct,
                       u_emission=black if lighting is None else gbuffer.emission,
-                      u_ambient=ambient_of(targets, lighting))
+                      u_ambient=filters.ambient_of(targets, lighting))
     raw = targets.texture(gbuffer.size)
     out = {"raw": raw}
     with timed(timer, "ao"):
@@ -163,7 +162,6 @@ def thesis_composite(targets, gbuffer, lighting, effect, settings, ssdo: bool) -
     textures at full resolution; ``settings.debug`` makes beauty the debug view. Without
     ``lighting`` (an AO-only plan) only "ao" holds a meaningful value."""
     from gipipe.backends.gl.context import load_program
-    from gipipe.backends.gl.ssao import ambient_of
 
     program = load_program(filters.VERTEX_SHADER, "thesis_composite.frag.glsl",
                            {"THESIS_SSDO": ssdo})
@@ -175,7 +173,7 @@ def thesis_composite(targets, gbuffer, lighting, effect, settings, ssdo: bool) -
                      {"u_effect": effect,
                       "u_direct": lighting.direct if lighting is not None else gbuffer.albedo,
                       "u_emission": gbuffer.emission, "u_albedo": gbuffer.albedo,
-                      "u_depth": gbuffer.depth, "u_ambient": ambient_of(targets, lighting)},
+                      "u_depth": gbuffer.depth, "u_ambient": filters.ambient_of(targets, lighting)},
                      {"u_full_size": tuple(float(x) for x in gbuffer.size),
                       "u_debug": int(bool(settings.debug))})
     finally:
