@@ -32,8 +32,6 @@ KNOWN_LOOPS: list[frozenset[str]] = [
     # materials reads the scene model's records; the loader's parts build materials.
     frozenset({"materials", "scene", "scene.loader", "scene.bound_materials",
                "scene.light_prims"}),
-    # world flattens the model's records; Scene's world-space view calls world.
-    frozenset({"scene.model", "scene.world"}),
 ]
 
 

@@ -3,8 +3,8 @@
 The package in three parts, each read on its own:
 
 - the model (`gipipe.scene.model`): the records `Scene`, `Mesh`, `Material`, `Texture`,
-  `Triangles`, `StageSettings` and `Scene.digest`; `gipipe.scene.world` flattens them to world
-  space;
+  `StageSettings` and `Scene.digest`; `gipipe.scene.world` flattens them to world space
+  (`Triangles`);
 - the loader (`gipipe.scene.loader`: `load_stage`), with opening the stage (`.layers`), meshes
   (`.meshes`, `.geometry`), instancing (`.instancing`), material bindings (`.bound_materials`),
   lights (`.light_prims`) and the camera (`.cameras`);
@@ -16,9 +16,9 @@ Everything public is importable from ``gipipe.scene``.
 from gipipe.scene.geometry import GPRIM_TYPES, fan_triangulate
 from gipipe.scene.layers import open_stage
 from gipipe.scene.loader import load_stage
-from gipipe.scene.model import (DIGEST_SKIPS, Material, Mesh, Scene, StageSettings, Texture,
-                                Triangles)
+from gipipe.scene.model import DIGEST_SKIPS, Material, Mesh, Scene, StageSettings, Texture
 from gipipe.scene.settings import DEFAULT_RESOLUTION, MAX_RESOLUTION, _stage_settings
+from gipipe.scene.world import Triangles
 
 __all__ = ["DEFAULT_RESOLUTION", "DIGEST_SKIPS", "GPRIM_TYPES", "MAX_RESOLUTION", "Material",
            "Mesh", "Scene", "StageSettings", "Texture", "Triangles", "fan_triangulate",

@@ -28,6 +28,7 @@ import numpy as np
 from gipipe.camera import Camera
 from gipipe.effects import EffectPlan
 from gipipe.lights import Light
+from gipipe.scene.world import Triangles, _flatten  # noqa: F401  (Triangles: re-exported)
 
 
 @dataclass(frozen=True, eq=False)
@@ -164,31 +165,6 @@ class Mesh:
         return len(self.transforms)
 
 
-@dataclass(frozen=True, eq=False)
-class Triangles:
-    """All geometry flattened to world space (instances expanded). N = 3T corners.
-
-    positions: (N, 3) float64 world; normals: (N, 3) float32 unit; uv, uv1: (N, 2) float32
-    (zeros where a mesh has none; ``has_uv`` / ``has_uv1`` (T,) bool say which); material,
-    mesh, instance: (T,) int32; double_sided: (T,) bool.
-    """
-
-    positions: np.ndarray
-    normals: np.ndarray
-    uv: np.ndarray
-    uv1: np.ndarray
-    has_uv: np.ndarray
-    has_uv1: np.ndarray
-    material: np.ndarray
-    mesh: np.ndarray
-    instance: np.ndarray
-    double_sided: np.ndarray
-
-    @property
-    def count(self) -> int:
-        return len(self.material)
-
-
 @dataclass(frozen=True)
 class StageSettings:
     """gipipe's attributes on the RenderSettings prim (``gipipe:*``), plus where they came from.
@@ -247,8 +223,6 @@ class Scene:
     def triangles(self) -> Triangles:
         """World-space geometry of every instance, computed once (see `Triangles`)."""
         if getattr(self, "_triangles", None) is None:
-            from gipipe.scene.world import _flatten
-
             self._triangles = _flatten(self.meshes)
         return self._triangles
 

@@ -1,10 +1,41 @@
-"""World-space geometry of a `Scene`: every instance flattened into `Triangles`, and the world
-bounds computed without flattening. Both batch meshes of one shape into one matmul."""
+"""World-space geometry of a `Scene`: the `Triangles` record, every instance flattened into it,
+and the world bounds computed without flattening. Both batch meshes of one shape into one
+matmul. The scene model (`gipipe.scene.model`) builds on this module; it reads the `Mesh`
+records by their fields only."""
 from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from gipipe.scene.model import Mesh, Triangles
+if TYPE_CHECKING:   # annotations only: the model imports this module
+    from gipipe.scene.model import Mesh
+
+
+@dataclass(frozen=True, eq=False)
+class Triangles:
+    """All geometry flattened to world space (instances expanded). N = 3T corners.
+
+    positions: (N, 3) float64 world; normals: (N, 3) float32 unit; uv, uv1: (N, 2) float32
+    (zeros where a mesh has none; ``has_uv`` / ``has_uv1`` (T,) bool say which); material,
+    mesh, instance: (T,) int32; double_sided: (T,) bool.
+    """
+
+    positions: np.ndarray
+    normals: np.ndarray
+    uv: np.ndarray
+    uv1: np.ndarray
+    has_uv: np.ndarray
+    has_uv1: np.ndarray
+    material: np.ndarray
+    mesh: np.ndarray
+    instance: np.ndarray
+    double_sided: np.ndarray
+
+    @property
+    def count(self) -> int:
+        return len(self.material)
 
 
 def _length(v: np.ndarray) -> np.ndarray:
