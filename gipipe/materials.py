@@ -1,4 +1,7 @@
-"""UsdPreviewSurface -> `gipipe.scene.Material` (constants, or UsdUVTexture read with OpenImageIO)."""
+"""UsdPreviewSurface -> `gipipe.scene.Material` (constants, or UsdUVTexture read with OpenImageIO).
+
+Below the loader: it fills the scene model's records (`gipipe.scene.model`), and the loader's
+parts (`gipipe.scene.bound_materials`, `.light_prims`) call it."""
 from __future__ import annotations
 
 import numpy as np
@@ -6,6 +9,7 @@ import numpy as np
 from gipipe.errors import StageError
 from gipipe.materialx import (STANDARD_SURFACE_INPUTS, standard_surface_value,
                               standard_surface_values, surface_shader)
+from gipipe.scene.model import Material, Texture
 
 MAX_TEXTURE_FACTOR = 1e30   # |scale|, |bias| of a UsdUVTexture: products stay finite in float32
 # Inputs whose textures are read but not sampled per pixel: the material takes the mean.
@@ -84,8 +88,6 @@ def _shader_id(shader) -> str:
 def _texture(shader, output: str, time, file, warnings):
     from pxr import UsdShade
 
-    from gipipe.scene import Texture
-
     prim = str(shader.GetPath())
     file_input = shader.GetInput("file")
     asset = file_input.Get(time) if file_input else None
@@ -140,8 +142,6 @@ def _texture(shader, output: str, time, file, warnings):
 
 def read_preview_surface(material, time, file, warnings: list[str]):
     """A `Material` from the UsdPreviewSurface a material's surface output reaches."""
-    from gipipe.scene import Material
-
     path = str(material.GetPath())
     shader, kind = surface_shader(material)
     if shader is None:

@@ -29,9 +29,6 @@ KNOWN_LOOPS: list[frozenset[str]] = [
     # jobs.code_versions imports the reference's and the bake's version numbers, and the
     # reference cache and the bake run their jobs through jobs.
     frozenset({"jobs", "backends.mitsuba.bake", "backends.mitsuba.cache"}),
-    # materials reads the scene model's records; the loader's parts build materials.
-    frozenset({"materials", "scene", "scene.loader", "scene.bound_materials",
-               "scene.light_prims"}),
 ]
 
 

@@ -123,6 +123,8 @@ class _LightPrims:
 
     def _light_texture_rgb(self, resolved: str, path: str) -> np.ndarray:
         """(h, w, 3) float64 linear, >= 0, of a light's texture file (grey ones repeated)."""
+        # here, not at the top: gipipe.materials imports gipipe.scene.model, whose package
+        # (gipipe.scene) imports this module first
         from gipipe.materials import read_texture_file
 
         image = read_texture_file(resolved, "auto", self.file, path)
