@@ -20,9 +20,11 @@ whose record has the same key, so a killed batch resumes to the output an uninte
 writes; two processes on one ``DIR`` take the lock, so no job runs twice at once.
 
 `job_key` is the one key function: a sha256 of the inputs the caller names plus `code_versions`
-(the gipipe version, ``REFERENCE_VERSION``, ``BAKE_VERSION``). Job records, the reference cache
-(`gipipe.backends.mitsuba.cache`), the bake's lightmaps and Dask task names are keyed by it, so
-bumping any code version invalidates every one of them.
+(the gipipe version and the ``code_version`` each backend declares: the reference's
+``REFERENCE_VERSION``, the bake's ``BAKE_VERSION``; this module asks the registry and imports
+no backend). Job records, the reference cache (`gipipe.backends.mitsuba.cache`), the bake's
+lightmaps and Dask task names are keyed by it, so bumping any code version invalidates every
+one of them.
 
 Executors. `run_local` runs each stage's root, then its jobs, on the calling thread: first those
 no other process holds, then it waits for the rest. `run_dask` submits each root, then the jobs
@@ -37,6 +39,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import functools
 import hashlib
 import json
 import os
@@ -49,6 +52,8 @@ from typing import Any, Callable, NamedTuple, Protocol
 
 import numpy as np
 
+from gipipe import __version__
+from gipipe.backends.registry import available_backends, get_backend
 from gipipe.errors import GipipeError
 from gipipe.io.atomic import write_json
 from gipipe.io.outputs import safe_name
@@ -92,12 +97,21 @@ def job_paths(out: str | Path, *job) -> tuple[Path, Path]:
 
 
 def code_versions() -> dict[str, Any]:
-    """The versions of the code whose change changes a job's output for the same inputs."""
-    from gipipe import __version__
-    from gipipe.backends.mitsuba.bake import BAKE_VERSION
-    from gipipe.backends.mitsuba.cache import REFERENCE_VERSION
+    """The versions of the code whose change changes a job's output for the same inputs: the
+    gipipe version and each registered backend's declared ``code_version`` (`Backend`), by
+    backend name."""
+    versions: dict[str, Any] = {"gipipe": __version__}
+    for name in _versioned_backends():
+        versions[name] = get_backend(name).code_version
+    return versions
 
-    return {"gipipe": __version__, "reference": REFERENCE_VERSION, "bake": BAKE_VERSION}
+
+@functools.lru_cache(maxsize=None)
+def _versioned_backends() -> tuple[str, ...]:
+    """The registered backends that declare a code version (the set is fixed for a process;
+    the versions themselves are read on every key)."""
+    return tuple(name for name in sorted(available_backends())
+                 if get_backend(name).code_version is not None)
 
 
 def job_key(**inputs: Any) -> str:

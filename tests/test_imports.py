@@ -26,9 +26,6 @@ ROOT = Path(__file__).resolve().parents[1] / PACKAGE
 # scoring layer's loop, being taken apart with the file-format modules under gipipe/io/.
 KNOWN_LOOPS: list[frozenset[str]] = [
     frozenset({"score", "distributed", "report", "sweep", "temporal"}),
-    # jobs.code_versions imports the reference's and the bake's version numbers, and the
-    # reference cache and the bake run their jobs through jobs.
-    frozenset({"jobs", "backends.mitsuba.bake", "backends.mitsuba.cache"}),
 ]
 
 

@@ -13,20 +13,40 @@ import pytest
 import gipipe  # noqa: F401
 from gipipe import jobs
 from gipipe.backends.mitsuba import bake, cache
+from gipipe.backends.registry import available_backends, get_backend
 from gipipe.jobs import JobId, job_key, job_lock, read_record, write_record
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def _declared_versions() -> dict:
+    """{backend: the backend} of every registered backend that declares a code version."""
+    found = {name: get_backend(name) for name in available_backends()
+             if get_backend(name).code_version is not None}
+    assert found, "no backend declares a code_version: job keys would ignore backend code"
+    return found
 
 
 def test_the_key_covers_every_code_version(monkeypatch):
     base = job_key(kind="score", digest="abc")
     assert base == job_key(digest="abc", kind="score")    # order-free, deterministic
     assert base != job_key(kind="score", digest="abd")
-    for module, name in ((cache, "REFERENCE_VERSION"), (bake, "BAKE_VERSION"),
-                         (gipipe, "__version__")):
+    with monkeypatch.context() as patch:
+        patch.setattr(gipipe.jobs, "__version__", gipipe.__version__ + "x")
+        assert job_key(kind="score", digest="abc") != base, "gipipe version"
+    for name, backend in _declared_versions().items():
         with monkeypatch.context() as patch:
-            patch.setattr(module, name, getattr(module, name) + ("x" if name[0] == "_" else 1))
+            patch.setattr(backend, "code_version", backend.code_version + 1)
             assert job_key(kind="score", digest="abc") != base, name
+
+
+def test_the_declared_versions_are_the_modules_constants():
+    """The reference's and the bake's code versions are the numbers their modules keep (and
+    a key made before backends declared them is the key made now)."""
+    declared = {name: backend.code_version for name, backend in _declared_versions().items()}
+    assert declared["reference"] == cache.REFERENCE_VERSION
+    assert declared["bake"] == bake.BAKE_VERSION
+    assert jobs.code_versions() == {"gipipe": gipipe.__version__, **declared}
 
 
 def test_the_key_hashes_array_content():
@@ -53,9 +73,11 @@ def test_reference_cache_and_bake_keys_move_with_the_code_versions(monkeypatch):
 
     reference = cache.cache_key(Scene(), Settings(), Plan())
     channel = bake._hash("ao", 1.5, np.ones(3))
-    monkeypatch.setattr(bake, "BAKE_VERSION", bake.BAKE_VERSION + 1)
-    assert cache.cache_key(Scene(), Settings(), Plan()) != reference
-    assert bake._hash("ao", 1.5, np.ones(3)) != channel
+    for name, backend in _declared_versions().items():
+        with monkeypatch.context() as patch:
+            patch.setattr(backend, "code_version", backend.code_version + 1)
+            assert cache.cache_key(Scene(), Settings(), Plan()) != reference, name
+            assert bake._hash("ao", 1.5, np.ones(3)) != channel, name
 
 
 def test_a_record_is_reused_only_under_its_key(tmp_path):
@@ -120,6 +142,7 @@ def _imports(relative: str) -> set[str]:
     ("gipipe/io/outputs.py", "gipipe.backends"),       # I/O knows files, not backends
     ("gipipe/report.py", "gipipe.score"),
     ("gipipe/render.py", "gipipe.backends.gl"),
+    ("gipipe/jobs.py", "gipipe.backends.mitsuba"),     # backends declare their code versions
 ])
 def test_layers_reach_backends_only_through_the_registry(module, forbidden):
     bad = sorted(m for m in _imports(module) if m == forbidden or m.startswith(forbidden + "."))

@@ -583,6 +583,10 @@ class Backend:
     monte_carlo: ClassVar[bool] = False   # a Monte Carlo estimate, noisy with a known variance
     screen_space: ClassVar[bool] = False  # sees only what the camera's G-buffer holds
     description: ClassVar[str] = ""
+    # The version of this backend's code, for a backend whose output is kept across runs (a
+    # cache, recorded jobs): bumped when a change alters its output for the same inputs. Every
+    # declared version is part of every `gipipe.jobs.job_key`; None: nothing to declare.
+    code_version: ClassVar[int | None] = None
 
     def settings_for(self, preset: str = "default", scene=None, *,
                      preset_values: Mapping[str, Any] | None = None,

@@ -948,6 +948,7 @@ class BakeBackend(Backend):
     shading = "diffuse"      # lightmaps hold irradiance; drawn times albedo (Lambertian)
     monte_carlo = True
     description = "Mitsuba-baked lightmaps (AO, direct and indirect irradiance) drawn in moderngl"
+    code_version = BAKE_VERSION
 
     def check_available(self) -> None:
         from gipipe.llvm import LLVMNotFound, require_libllvm

@@ -2,8 +2,8 @@
 
 Key = `gipipe.jobs.job_key` of the scene's content (`Scene.digest()`: geometry, materials,
 lights, camera, stage settings), the reference settings that change pixels (everything but the
-cache folder), the effect plan and the Mitsuba version (it adds the code versions: gipipe,
-`REFERENCE_VERSION`, ``BAKE_VERSION``). Entries are
+cache folder), the effect plan and the Mitsuba version (it adds the code versions: gipipe and
+each backend's declared ``code_version``, here `REFERENCE_VERSION`). Entries are
 ``<dir>/reference/<key[:2]>/<key>.exr`` (the AOVs and their variances, via `gipipe.io.exr`) with
 a ``.json`` beside it (units, metadata, log, timings), both written atomically.
 
@@ -17,6 +17,8 @@ import os
 from pathlib import Path
 
 import numpy as np
+
+from gipipe.jobs import job_key
 
 DISABLED = ("off", "none", "false", "0")
 
@@ -45,8 +47,6 @@ REFERENCE_VERSION = 8
 
 def cache_key(scene, settings, plan) -> str:
     """`gipipe.jobs.job_key` of the module doc's inputs (it adds the code versions)."""
-    from gipipe.jobs import job_key
-
     try:
         import mitsuba
         mitsuba_version = mitsuba.__version__

@@ -31,6 +31,7 @@ from typing import ClassVar
 import numpy as np
 
 from gipipe.backends.base import Backend, RenderResult, Settings, ao_radius_setting, setting
+from gipipe.backends.mitsuba.cache import REFERENCE_VERSION
 from gipipe.effects import AO_DEFINITION, DEFAULT_AO_RADIUS_FRACTION, EFFECTS
 from gipipe.errors import BackendUnavailable
 
@@ -89,6 +90,7 @@ class ReferenceBackend(Backend):
     effects: ClassVar[frozenset[str]] = frozenset(EFFECTS)
     monte_carlo = True
     description: ClassVar[str] = "Mitsuba 3 path tracer with per-pixel variance (the reference)"
+    code_version: ClassVar[int] = REFERENCE_VERSION
 
     def principled_materials(self, scene, settings) -> list[str]:
         """Paths of the materials these settings render with a principled BSDF (none with
