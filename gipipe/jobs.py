@@ -75,18 +75,26 @@ class JobId(NamedTuple):
     backend: str
     preset: str
     frame: str | None = None   # a shot's frame label (`gipipe.shot.frame_label`)
+    # A reference job's own sample count (sweep's convergence line): a parameter its preset
+    # label (``spp<n>``) already tells apart, so it joins the record, not the path or label.
+    spp: int | None = None
+
+    @property
+    def place(self) -> tuple:
+        """The fields that name the job (every field but `spp`), for its path and label."""
+        return self[:4]
 
     @property
     def label(self) -> str:
         """"backend/preset" (and every further field that is set), for logs and failures."""
-        return "/".join(str(v) for v in self[1:] if v is not None)
+        return "/".join(str(v) for v in self.place[1:] if v is not None)
 
     def fields(self) -> dict[str, Any]:
         return {k: v for k, v in self._asdict().items() if v is not None}
 
     def paths(self, out: str | Path) -> tuple[Path, Path]:
         """(record, lock) paths; every part `safe_name`-d so nothing lands outside ``out``."""
-        parts = [safe_name(str(v)) for v in self if v is not None]
+        parts = [safe_name(str(v)) for v in self.place if v is not None]
         base = Path(out) / JOBS_DIR / Path(*parts[:-1])
         return base / f"{parts[-1]}.json", base / f".{parts[-1]}.lock"
 
@@ -400,9 +408,11 @@ def task_name(kind: str, path: str, open_graph, job: JobId | None = None) -> str
         version = [stat.st_mtime_ns, stat.st_size]
     except OSError:  # the client need not see the stage; the worker reports it
         version = None
+    job = None if job is None else JobId(*job)
     key = job_key(kind=kind, stage_file=path, stage_version=version, graph=repr(open_graph),
-                  job=None if job is None else list(job))
-    label = kind if job is None else "-".join([kind, *(str(v) for v in job[1:] if v is not None)])
+                  job=None if job is None else list(job.place if job.spp is None else job))
+    label = kind if job is None else \
+        "-".join([kind, *(str(v) for v in job.place[1:] if v is not None)])
     return f"gipipe-{label}-{Path(path).stem}-{key}"
 
 

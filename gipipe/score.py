@@ -503,20 +503,21 @@ class StageJobs:
 
         backend = get_backend(REFERENCE)
         backend.check_available()
+        declared = backend.Settings.field_with_role
         overrides = {}
-        if "pixel_sampling" in {f.name for f in dataclasses.fields(backend.Settings)}:
-            overrides["pixel_sampling"] = SCORE_PIXEL_SAMPLING
+        if declared("pixel_sampling"):
+            overrides[declared("pixel_sampling")] = SCORE_PIXEL_SAMPLING
         spp = spp if spp is not None else (self.spp or self.options.spp)
         if spp is not None:
-            overrides["spp"] = spp
+            overrides[declared("spp")] = spp
         overrides.update((self.options.overrides or {}).get(REFERENCE, {}))
         settings = backend.settings_for(self.options.reference_preset, self.scene, **overrides)
-        if self.options.seed is not None and hasattr(settings, "seed"):
-            settings = settings.replace(seed=int(self.options.seed))
+        if self.options.seed is not None and declared("seed"):
+            settings = settings.replace_role("seed", int(self.options.seed))
         if seed_offset:
-            if not hasattr(settings, "seed"):
+            if not declared("seed"):
                 return None
-            settings = settings.replace(seed=int(settings.seed) + seed_offset)
+            settings = settings.replace_role("seed", int(settings.role_value("seed")) + seed_offset)
         return settings
 
     def _backend_settings(self, backend: str, preset: str):
@@ -529,9 +530,9 @@ class StageJobs:
         settings = found.settings_for(preset, self.scene,
                                       preset_values=self._preset_values(backend, preset),
                                       **(self.options.overrides or {}).get(backend, {}))
-        if self.options.seed is not None and hasattr(settings, "seed") and \
+        if self.options.seed is not None and settings.field_with_role("seed") and \
                 is_monte_carlo(found):
-            settings = settings.replace(seed=int(self.options.seed))
+            settings = settings.replace_role("seed", int(self.options.seed))
         return settings
 
     def _render(self, backend: str, preset: str, settings) -> RenderResult:
@@ -553,7 +554,7 @@ class StageJobs:
         digest and settings, under $GIPIPE_CACHE or ~/.cache/gipipe), so a stage scored again,
         or by another command, is not path traced twice. With ``--until-resolved`` the render
         is built from recorded sample batches (`_accumulated`)."""
-        if self.options.until_resolved and hasattr(settings, "seed") and \
+        if self.options.until_resolved and settings.field_with_role("seed") and \
                 self._batch_index(settings.spp) is not None:
             return self._accumulated(settings)
         started = time.perf_counter()
@@ -664,7 +665,7 @@ class StageJobs:
         single render when the reference has no seed."""
         settings = self._reference_settings()
         twin = self._reference_settings(NOISE_SEED_OFFSET)
-        self.reference_spp = getattr(settings, "spp", None)
+        self.reference_spp = settings.role_value("spp")
         self.reference = self._run_reference(settings, twin, self.options.reference_preset)
 
     def reference_for(self, backend: str) -> tuple[RenderResult, str]:
@@ -729,7 +730,7 @@ class StageJobs:
         from gipipe.backends.registry import get_backend
 
         jobs = [JobId(self.name, NOISE_BACKEND, self.options.reference_preset, self.frame)]
-        jobs += [JobId(self.name, REFERENCE, f"spp{n}", self.frame)
+        jobs += [JobId(self.name, REFERENCE, f"spp{n}", self.frame, spp=n)
                  for n in self.options.reference_spps]
         # A named backend that cannot be scored is refused before any render (`check_requests`);
         # here it is only met on a Dask worker, or left out with --skip-unavailable.
@@ -769,13 +770,13 @@ class StageJobs:
                             self.name)
                 return True
         elif backend == REFERENCE:  # a lower-spp reference (sweep's convergence line)
-            settings = self._reference_settings(NOISE_SEED_OFFSET, spp=int(preset[3:]))
+            settings = self._reference_settings(NOISE_SEED_OFFSET, spp=job.spp)
             if settings is None:
-                settings = self._reference_settings(spp=int(preset[3:]))
-            if hasattr(settings, "cache_dir"):
+                settings = self._reference_settings(spp=job.spp)
+            if settings.field_with_role("cache"):
                 # A cache hit reports the time to load, not to render: the convergence line
                 # needs the render time, and low-spp renders are cheap to redo.
-                settings = settings.replace(cache_dir="off")
+                settings = settings.replace_role("cache", "off")
         else:
             settings = self._backend_settings(backend, preset)
         key = job_key(kind="score", digest=self.digest, backend=backend, preset=preset,

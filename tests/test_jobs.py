@@ -104,7 +104,7 @@ def test_a_held_job_is_skipped_without_waiting(tmp_path):
 
 def test_job_identity_is_a_tuple_of_fields():
     job = JobId("stage", "bake", "high")
-    assert job == ("stage", "bake", "high", None) and job.label == "bake/high"
+    assert job == ("stage", "bake", "high", None, None) and job.label == "bake/high"
     assert job.fields() == {"stage": "stage", "backend": "bake", "preset": "high"}
     record, lock = job.paths("/out")
     assert record == Path("/out/_jobs/stage/bake/high.json")
@@ -115,6 +115,11 @@ def test_job_identity_is_a_tuple_of_fields():
     assert frame.label == "bake/high/f0003" and frame.fields()["frame"] == "f0003"
     assert frame.paths("/out") == (Path("/out/_jobs/stage/bake/high/f0003.json"),
                                    Path("/out/_jobs/stage/bake/high/.f0003.lock"))
+    # A reference at a spp of its own carries it as a field; its preset label already names
+    # the job, so the path and label are those of the label alone.
+    lower = JobId("stage", "reference", "spp16", spp=16)
+    assert lower.spp == 16 and lower.fields()["spp"] == 16 and lower.label == "reference/spp16"
+    assert lower.paths("/out")[0] == Path("/out/_jobs/stage/reference/spp16.json")
 
 
 def test_failures_are_one_line_naming_the_stage_and_the_job():

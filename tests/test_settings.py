@@ -239,3 +239,24 @@ def test_a_tuned_field_declares_values_its_range_and_choices_allow():
                 {"range": "[1, 8]", "cost": True}):
         with pytest.raises(ValueError, match="tune"):
             setting(2, doc="d", **bad)
+
+
+ROLES = ("ao_radius", "preset", "seed", "spp", "cache", "pixel_sampling")
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_role_names_one_field_the_pipeline_reads_and_sets(backend):
+    """What the pipeline reads or sets by role (the reference's spp, a Monte Carlo seed, a
+    cache folder) is declared on the field, not probed for by name."""
+    settings = get_backend(backend).Settings()
+    for role in ROLES:
+        holders = [n for n, d in settings.declarations().items() if d.role == role]
+        assert len(holders) <= 1, f"{backend}: {role} declared on {holders}"
+        if holders:
+            assert settings.role_value(role) == getattr(settings, holders[0])
+    if settings.field_with_role("seed"):
+        changed = settings.replace_role("seed", 7)
+        assert changed.role_value("seed") == 7 and type(changed) is type(settings)
+    assert _ConstantSettings().role_value("spp", "none") == "none"
+    with pytest.raises(SettingsError, match="no cache setting"):
+        _ConstantSettings().replace_role("cache", "off")

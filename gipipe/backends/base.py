@@ -121,8 +121,11 @@ class Declaration:
     names this machine or run rather than the picture: folders, the Mitsuba variant).
     preset: compared when naming the preset some settings match (False for where and how long
     rather than how: the AO radius, the number of frames).
-    role: "ao_radius" (0 = the stage's ``gipipe:ao:radius``, resolved by `Backend.render`) or
-    "preset" (`Backend.settings_for` writes the preset's name into it), else "".
+    role: what the pipeline reads or sets it as, whatever the field's name: "ao_radius" (0 = the
+    stage's ``gipipe:ao:radius``, resolved by `Backend.render`), "preset" (`Backend.settings_for`
+    writes the preset's name into it), "seed" (a Monte Carlo estimate's seed, which ``--seed``
+    sets), "spp" (samples per pixel), "cache" (a cache folder; "off" disables it),
+    "pixel_sampling" (where camera rays go in a pixel), else "".
     tune: the values ``gipipe tune`` tries for it (ascending for numbers), None when it is not
     tuned; cost: one of the fields that set a frame's cost, whose values' product is the
     search's grid (docs/tuning.md).
@@ -294,8 +297,21 @@ class Settings:
 
     @classmethod
     def field_with_role(cls, role: str) -> str | None:
-        """The field declared with ``role`` ("ao_radius", "preset"), or None."""
+        """The field declared with ``role`` (`Declaration`), or None."""
         return next((n for n, d in cls.declarations().items() if d.role == role), None)
+
+    def role_value(self, role: str, default: Any = None) -> Any:
+        """The value of the field declared with ``role``; ``default`` without one."""
+        name = self.field_with_role(role)
+        return default if name is None else getattr(self, name)
+
+    def replace_role(self, role: str, value: Any):
+        """A copy with the field declared with ``role`` set to ``value`` (`SettingsError`
+        without one)."""
+        name = self.field_with_role(role)
+        if name is None:
+            raise SettingsError(f"{type(self).__name__} declares no {role} setting")
+        return self.replace(**{name: value})
 
     @classmethod
     def coerce(cls, name: str, value: Any) -> Any:

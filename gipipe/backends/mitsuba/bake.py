@@ -112,7 +112,7 @@ class BakeSettings(Settings):
     bounces: int = setting(3, range=f"[0, {MAX_BOUNCES}]",
                            doc="indirect bounces; 0 = no indirect light")
     ao_radius: float = ao_radius_setting()
-    seed: int = setting(0, range="[0, inf)", doc="sampler seed")
+    seed: int = setting(0, range="[0, inf)", role="seed", doc="sampler seed")
     memory_budget_mb: float = setting(256.0, unit="MiB", range="(0, inf)",
                                       doc="Dr.Jit memory for one batch of texels x samples")
     output_dir: str = setting("", stage=False, doc="DIR of the output contract: lightmaps are "

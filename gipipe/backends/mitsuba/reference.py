@@ -45,9 +45,10 @@ class ReferenceSettings(Settings):
     machine rather than the picture (the cache, the variant, the wavefront) is not read from
     the stage."""
 
-    spp: int = setting(64, unit="samples per pixel", range=f"[1, {MAX_SPP}]",
+    spp: int = setting(64, unit="samples per pixel", range=f"[1, {MAX_SPP}]", role="spp",
                        doc="per batch when target_error > 0")
-    seed: int = setting(0, doc="random seed; the same seed and settings give the same image")
+    seed: int = setting(0, role="seed",
+                        doc="random seed; the same seed and settings give the same image")
     bounces: int = setting(8, range="[0, 1024]", doc="diffuse bounces for indirect (1 = one "
                            "bounce, what SSDO approximates)")
     rr_depth: int = setting(5, range="[1, inf)", doc="path depth from which Russian roulette "
@@ -58,8 +59,9 @@ class ReferenceSettings(Settings):
     # Batches run until there are at least 2 spp (a variance) whatever the budget.
     time_budget_s: float = setting(600.0, unit="seconds", range="(0, inf)",
                                    doc="wall-clock budget for target_error batches")
-    cache_dir: str = setting("", stage=False, doc="cache folder; \"\" = $GIPIPE_CACHE or "
-                             "~/.cache/gipipe; \"off\" disables the cache")
+    cache_dir: str = setting("", stage=False, role="cache",
+                             doc="cache folder; \"\" = $GIPIPE_CACHE or ~/.cache/gipipe; "
+                                 "\"off\" disables the cache")
     variant: str = setting("llvm_ad_rgb", stage=False, doc="Mitsuba variant: llvm_ad_rgb "
                            "(CPU), or cuda_ad_rgb where a GPU is there")
     ao_radius: float = ao_radius_setting()
@@ -71,7 +73,7 @@ class ReferenceSettings(Settings):
                                  doc="samples traced at once (bounds the memory)")
     # The GL backends sample each pixel at its centre: "centre" removes the filter mismatch
     # of a box-filtered reference at every edge (docs/reference.md, Noise).
-    pixel_sampling: str = setting("box", choices=PIXEL_SAMPLINGS,
+    pixel_sampling: str = setting("box", choices=PIXEL_SAMPLINGS, role="pixel_sampling",
                                   doc="where camera rays go in a pixel: box = uniform over its "
                                       "square (the box filter, an antialiased image); centre = "
                                       "through the pixel centre, as a rasteriser samples "
