@@ -73,8 +73,7 @@ def render_scene(scene: Scene, backend_name: str, preset: str = "default", *, se
         settings = backend.settings_for(preset, scene, **overrides)
     elif overrides:
         raise TypeError("render_scene: give settings or overrides, not both")
-    plan = scene.effects.restricted(backend.effects)
-    result = backend.render(scene, settings, plan)
+    result = backend.render(scene, settings, scene.effects)   # it narrows the plan to its effects
     result.preset = preset  # the caller's name, also for settings edited after the preset's
     return result
 

@@ -164,16 +164,17 @@ def test_settings_reject_unknown_and_bad_values_and_round_trip():
 def test_constants_are_a_pure_function_of_settings_camera_viewport():
     cam = look_at((0, 3, 3), (0, 0, 0), (0, 1, 0), fov_deg=50, resolution=(80, 40))
     s = GTAOSettings()
-    c = gtao_constants(s, cam, (80, 40), scene_radius=0.7)
-    assert c == gtao_constants(s, cam, (80, 40), scene_radius=0.7)
+    c = gtao_constants(s, cam, (80, 40), ao_radius=0.7)
+    assert c == gtao_constants(s, cam, (80, 40), ao_radius=0.7)
     left, right, bottom, top = cam.window
     assert c.window_origin == pytest.approx((left, bottom), rel=1e-12)
     assert c.window_pixel == pytest.approx(((right - left) / 80, (top - bottom) / 40), rel=1e-12)
-    assert c.radius == 0.7                                     # 0 = the stage's radius
+    assert c.radius == 0.7                                     # the resolved radius, as given
     assert c.radius_pixels == pytest.approx(0.7 / c.window_pixel[0])
-    assert gtao_constants(s.replace(radius=2.0), cam, (80, 40), scene_radius=0.7).radius == 2.0
+    doubled = gtao_constants(s.replace(radius_multiplier=2.0), cam, (80, 40), ao_radius=0.7)
+    assert doubled.radius == pytest.approx(1.4)
     assert c.falloff_far == pytest.approx(0.7)                 # default: a hard cut at R
-    soft = gtao_constants(s.replace(falloff_range=0.2), cam, (80, 40), scene_radius=1.0)
+    soft = gtao_constants(s.replace(falloff_range=0.2), cam, (80, 40), ao_radius=1.0)
     assert soft.falloff_far == pytest.approx(1.1) and soft.falloff_inv_width == pytest.approx(5)
     assert c.defines["GTAO_SLICE_COUNT"] == 3 and c.defines["GTAO_MULTI_BOUNCE"] == 0
     # A uniform scale in camera_to_world moves into the projection; the window read back from
@@ -182,7 +183,7 @@ def test_constants_are_a_pure_function_of_settings_camera_viewport():
 
     scaled = dataclasses.replace(cam, camera_to_world=cam.camera_to_world @ np.diag([2, 2, 2, 1.]))
     _, projection = rigid_camera(scaled)
-    c2 = gtao_constants(s, scaled, (80, 40), scene_radius=0.7, projection=projection)
+    c2 = gtao_constants(s, scaled, (80, 40), ao_radius=0.7, projection=projection)
     assert c2.window_origin == pytest.approx(c.window_origin, rel=1e-9)
 
 
@@ -192,7 +193,7 @@ def test_temporal_noise_rotates_the_sequence_per_frame_as_xegtao():
     cam = look_at((0, 3, 3), (0, 0, 0), (0, 1, 0), fov_deg=50, resolution=(8, 8))
 
     def offset(settings, frame):
-        return gtao_constants(settings, cam, (8, 8), scene_radius=0.5,
+        return gtao_constants(settings, cam, (8, 8), ao_radius=0.5,
                               frame_index=frame).noise_index_offset
 
     still, rotating = GTAOSettings(noise_seed=2), GTAOSettings(noise_seed=2, temporal_noise=True)
@@ -441,14 +442,14 @@ def test_xegtao_preset_has_xegtaos_defaults_and_constants():
             s.clamp_after_denoise, s.per_step_noise, s.slice_normalisation) == \
         (3, 3, 1, 1.457, 0.615, True, 2.0, 2.2, True, True, False)
     cam = look_at((0, 3, 3), (0, 0, 0), (0, 1, 0), resolution=(40, 40))
-    c = gtao_constants(s, cam, (40, 40), scene_radius=0.5)
+    c = gtao_constants(s, cam, (40, 40), ao_radius=0.5)
     assert c.radius == pytest.approx(0.5 * 1.457)
     assert c.falloff_far == pytest.approx(c.radius)                      # the fade ends at R
     assert 1.0 / c.falloff_inv_width == pytest.approx(0.615 * c.radius)  # and starts 0.615 R in
     assert c.output_range == (0.03, 1.5) and c.denoise_output_max == 1.0
     assert c.defines["GTAO_PER_STEP_NOISE"] == 1
     assert s.depth_mips and c.defines["GTAO_DEPTH_MIPS"] == 1 and c.depth_mip_offset == 3.30
-    undenoised = gtao_constants(s.replace(denoise_passes=0), cam, (40, 40), scene_radius=0.5)
+    undenoised = gtao_constants(s.replace(denoise_passes=0), cam, (40, 40), ao_radius=0.5)
     assert undenoised.output_range == (0.03, 1.0)    # the main pass is the last one: clamp there
 
 
@@ -527,7 +528,7 @@ def test_depth_mip_chain_is_xegtaos_prefilter(backend):
     packed = np.zeros((h, w, 4), np.float32)
     packed[..., 0] = depth
     cam = look_at((0, 3, 3), (0, 0, 0), (0, 1, 0), resolution=(w, h))
-    c = gtao_constants(backend.settings_for("xegtao"), cam, (w, h), scene_radius=0.5)
+    c = gtao_constants(backend.settings_for("xegtao"), cam, (w, h), ao_radius=0.5)
     source = ctx.texture((w, h), 4, packed.tobytes(), dtype="f4")
     textures, framebuffers = gtao_module._depth_mip_chain(ctx, source, c)
     mul, add = c.depth_mip_falloff

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import types
 from pathlib import Path
 
 import numpy as np
@@ -104,8 +105,9 @@ def test_constants_are_a_pure_function_of_settings_camera_viewport():
                             orthographic=False, radius=0.7)
     assert biased.angle_bias == pytest.approx((math.sqrt(3) / 2, 0.5))
     assert c.defines == {"HBAO_DIRECTIONS": 8, "HBAO_STEPS": 6, "HBAO_ORTHOGRAPHIC": 0}
+    # The radius arrives resolved: the template refuses one that is not a positive length.
     with pytest.raises(SettingsError):
-        hbao_constants(s, projection, (80, 40), orthographic=False, radius=0.0)
+        HBAOBackend.ao_radius(types.SimpleNamespace(ao_radius=0.0), s)
 
 
 def test_plan_without_ao_computes_nothing(backend, plane_stage):

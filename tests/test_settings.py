@@ -260,3 +260,12 @@ def test_a_role_names_one_field_the_pipeline_reads_and_sets(backend):
     assert _ConstantSettings().role_value("spp", "none") == "none"
     with pytest.raises(SettingsError, match="no cache setting"):
         _ConstantSettings().replace_role("cache", "off")
+
+
+def test_only_the_template_resolves_the_ao_radius():
+    """`Backend.render` resolves the AO radius once (`Backend.ao_radius`) and hands it to
+    `_render`; no backend module applies the rule again."""
+    root = Path(__file__).resolve().parents[1] / "gipipe"
+    again = sorted(str(p.relative_to(root)) for p in root.rglob("*.py")
+                   if p.name != "base.py" and "resolve_ao_radius" in p.read_text())
+    assert not again, f"resolve_ao_radius called outside backends/base.py: {again}"

@@ -645,9 +645,11 @@ class Backend:
                 return name
         return "custom"
 
-    def ao_radius(self, scene, settings: Settings) -> float:
+    @staticmethod
+    def ao_radius(scene, settings: Settings) -> float:
         """The AO radius this render uses, world units (`resolve_ao_radius`); the stage's for
-        a backend without an AO radius setting."""
+        a backend without an AO radius setting. `render` passes it to `_render` as
+        ``ao_radius``: a backend's passes use that value and never resolve it again."""
         name = settings.field_with_role("ao_radius")
         return resolve_ao_radius(getattr(settings, name) if name else 0.0, scene.ao_radius)
 

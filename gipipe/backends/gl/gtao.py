@@ -65,7 +65,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from gipipe.backends.base import (Backend, RenderResult, Settings, ao_radius_setting,
-                                  frames_setting, resolve_ao_radius, setting, warmup_setting)
+                                  frames_setting, setting, warmup_setting)
 from gipipe.errors import GipipeError, SettingsError
 from gipipe.shot import frame_index
 
@@ -292,13 +292,14 @@ def window_from_projection(projection: np.ndarray, orthographic: bool) -> tuple[
 
 
 def gtao_constants(settings: GTAOSettings, camera, viewport: tuple[int, int], *,
-                   scene_radius: float, projection: np.ndarray | None = None,
+                   ao_radius: float, projection: np.ndarray | None = None,
                    frame_index: int = 0) -> GTAOConstants:
     """Settings + camera + viewport -> the constants the shaders see (no GL, no side effects).
 
-    camera: `gipipe.camera.Camera`; viewport: (w, h) pixels; scene_radius: the stage's AO
-    radius, used when ``settings.radius`` is 0 (`resolve_ao_radius`); projection: the G-buffer's clip-from-view matrix
-    (default ``camera.projection_matrix()``).
+    camera: `gipipe.camera.Camera`; viewport: (w, h) pixels; ao_radius: the AO radius of the
+    render in world units, as `Backend.render` resolved it (`Backend.ao_radius`: ``radius`` 0 =
+    the stage's); projection: the G-buffer's clip-from-view matrix (default
+    ``camera.projection_matrix()``).
     """
     w, h = int(viewport[0]), int(viewport[1])
     orthographic = camera.projection == "orthographic"
@@ -306,7 +307,7 @@ def gtao_constants(settings: GTAOSettings, camera, viewport: tuple[int, int], *,
         projection = camera.projection_matrix()
     left, right, bottom, top = window_from_projection(projection, orthographic)
     pixel = ((right - left) / w, (top - bottom) / h)
-    radius = resolve_ao_radius(settings.radius, scene_radius) * float(settings.radius_multiplier)
+    radius = float(ao_radius) * float(settings.radius_multiplier)
     # Screen radius in pixels: the world radius over one pixel's footprint (x), at depth 1 for a
     # perspective camera (the shader divides by the depth) or everywhere for an orthographic one.
     radius_pixels = radius / pixel[0]
@@ -553,7 +554,7 @@ class GTAOBackend(Backend):
 
         gbuffer = render_gbuffer(scene, camera, timer=timer)
         full_size = (gbuffer.width, gbuffer.height)
-        full = gtao_constants(settings, gbuffer.camera, full_size, scene_radius=ao_radius,
+        full = gtao_constants(settings, gbuffer.camera, full_size, ao_radius=ao_radius,
                               projection=gbuffer.projection, frame_index=frame_index(scene))
         constants = half_resolution(full, full_size) if settings.downsampling else full
         w, h = (int(x) for x in constants.viewport_size)

@@ -80,7 +80,6 @@ from gipipe.backends.base import RenderResult, Settings, ao_radius_setting, sett
 from gipipe.backends.gl import blur as filters
 from gipipe.backends.gl.ssao import (ScreenSpaceBackend, ScreenSpaceSettings, ao_passes,
                                      blur_and_upsample, read_outputs)
-from gipipe.errors import SettingsError
 
 # ---- Defaults, each with why -----------------------------------------------------------------
 # NVIDIA's D3D11 HBAO sample: 8 directions x 6 steps (NUM_DIRECTIONS, NUM_STEPS).
@@ -165,10 +164,9 @@ def hbao_constants(settings: HBAOSettings, projection: np.ndarray, size: tuple[i
     """Settings + camera + viewport -> the constants the shader sees (no GL, no side effects).
 
     projection: (4, 4) clip-from-view matrix of the G-buffer (no shear); size: (w, h) of the AO
-    target in pixels; radius: the AO radius in world units (`gipipe.backends.gl.ssao.ao_radius`).
+    target in pixels; radius: the AO radius in world units, as `Backend.render` resolved it
+    (`gipipe.backends.base.Backend.ao_radius`, which refuses one that is not a positive length).
     """
-    if not (math.isfinite(radius) and radius > 0):
-        raise SettingsError(f"HBAOSettings: AO radius {radius} is not a positive length")
     w, h = (int(x) for x in size)
     # x_ndc = p00 x / -z (perspective) or p00 x (+ offset): one pixel is 2 / (p00 w) wide at depth
     # 1 (or everywhere), so R spans R p00 w / 2 pixels there.

@@ -57,8 +57,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gipipe.backends.base import (Backend, RenderResult, Settings, ao_radius_setting,
-                                  resolve_ao_radius, setting)
+from gipipe.backends.base import Backend, RenderResult, Settings, ao_radius_setting, setting
 from gipipe.errors import BackendUnavailable, GipipeError
 
 BAKE_VERSION = 9              # bump when a change alters baked values (invalidates caches);
@@ -723,7 +722,8 @@ def bake_lightmaps(scene, settings: BakeSettings, channels,
     channels: names from `CHANNELS`. Each channel is cached under its own content hash
     (`channel_keys`): in this process always, and in DIR/<stage>/bake/<preset>/lightmaps when
     ``settings.output_dir`` is set. Only channels whose hash changed are baked again.
-    ao_radius: world units, as `Backend.render` resolved it; None = resolve it here.
+    ao_radius: world units, as `Backend.render` resolved it; None = by the same rule
+    (`Backend.ao_radius`), for a caller outside the template.
     """
     from gipipe.backends.mitsuba import atlas as atlas_mod
 
@@ -756,7 +756,7 @@ def bake_lightmaps(scene, settings: BakeSettings, channels,
     atlas, atlas_ms = entry
     log += atlas.notes
 
-    radius = resolve_ao_radius(s.ao_radius, scene.ao_radius) if ao_radius is None else ao_radius
+    radius = Backend.ao_radius(scene, s) if ao_radius is None else ao_radius
     keys = channel_keys(scene, s, atlas_key, radius)
     baker = None
     out: dict[str, Lightmap] = {}
