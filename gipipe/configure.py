@@ -16,7 +16,7 @@ With ``frame``, a perspective camera that fits the visible geometry to the frame
 asset without a camera needs before it can be rendered.
 
 Where it writes settings, the RenderSettings prim gets gipipe's applied API schema
-(`gipipe.schema.SETTINGS_API`), so USD tools know the attributes' types, defaults and docs.
+(`gipipe.schema.API_NAME`), so USD tools know the attributes' types, defaults and docs.
 
 Every layer is written atomically (an in-memory layer exported to a temporary file, renamed onto
 the target): a configure that fails leaves no file, or the previous one, behind.

@@ -32,24 +32,17 @@ CAMERA_Z = 10.0
 BACKENDS = registered_backends()
 RADIANCE_BACKENDS = registered_backends(lambda b: "direct" in b.effects)
 AO_BACKENDS = registered_backends(lambda b: "ao" in b.effects)
-FAST = {
-    "reference": ("preview", {"spp": 64, "bounces": 2, "cache_dir": "off"}),
-    "bake": ("low", {"ao_samples": 128, "light_samples": 16, "indirect_samples": 8,
-                     "frames": 1}),
-    "raster": ("low", {"frames": 1, "warmup": 0}),
-    "ssao": ("low", {"frames": 1, "warmup": 0}),
-    "ssdo": ("low", {"frames": 1, "warmup": 0}),
-    "gtao": ("low", {"frames": 1, "warmup": 0}),
-}
-# How much occlusion each AO backend must show from a nearby occluder: the ray-traced ones see
-# the ~0.2 the geometry gives; screen-space AO at the "low" preset sees a few percent, which still
-# tells drawn from undrawn (an undrawn occluder leaves AO at exactly 1 on a lone plane).
-AO_DROP = {"ssao": 0.02, "ssdo": 0.02, "gtao": 0.05, "bake": 0.08, "reference": 0.08}
+
+
+def fast_settings(backend: str, scene=None):
+    """The cheap settings each backend declares for these tests (`Backend.contract_profile`)."""
+    impl = get_backend(backend)
+    return impl.contract_profile.settings(impl, scene)
 
 
 def ao_drop(backend: str) -> float:
-    """AO_DROP's value; a backend not measured here yet is held to the smallest of them."""
-    return AO_DROP.get(backend, min(AO_DROP.values()))
+    """How much occlusion a nearby occluder must at least show (`ContractProfile.ao_drop`)."""
+    return get_backend(backend).contract_profile.ao_drop
 
 
 PLAN = EffectPlan(frozenset({"ao", "direct", "indirect", "emission"}), "authored")
@@ -174,9 +167,8 @@ def render(name: str, backend: str, tmp_root: str) -> dict[str, np.ndarray]:
         impl.check_available()
     except BackendUnavailable as exc:
         pytest.skip(str(exc))
-    preset, overrides = FAST.get(backend, ("default", {}))
     sc = scene(name, tmp_root)
-    result = impl.render(sc, impl.settings_for(preset, sc, **overrides), PLAN.restricted(impl.effects))
+    result = impl.render(sc, fast_settings(backend, sc), PLAN.restricted(impl.effects))
     return {k: v.data for k, v in result.aovs.items()}
 
 
@@ -290,3 +282,14 @@ def test_single_sided_back_face_ao_is_about_the_viewer_side(backend, root):
     open_ = aovs["ao"][pixel(-1.6, 1.2, 0.0)]
     assert open_ > 0.9
     assert beside < open_ - ao_drop(backend), (beside, open_)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_each_backend_declares_a_profile_its_settings_accept(backend):
+    """The profile these tests render with is the backend's own declaration: a preset it has,
+    overrides its settings accept (an unknown one is an error), a drop below one."""
+    impl = get_backend(backend)
+    profile = impl.contract_profile
+    assert profile.preset in impl.presets
+    assert isinstance(fast_settings(backend), impl.Settings)
+    assert 0 < profile.ao_drop < 1

@@ -26,7 +26,7 @@ from gipipe.lights import latlong_directions
 from gipipe.scene import load_stage
 
 from conftest import stage_text
-from test_conventions import FAST, SIZE, pixel, quad
+from test_conventions import SIZE, fast_settings, pixel, quad
 from test_scene_materials import _write_image
 
 ALBEDO = 0.5                         # the quads' displayColor
@@ -69,10 +69,8 @@ def _render(backend: str, path) -> dict[str, np.ndarray]:
         impl.check_available()
     except BackendUnavailable as exc:
         pytest.skip(str(exc))
-    preset, overrides = FAST.get(backend, ("low", {}))
     scene = load_stage(path)
-    result = impl.render(scene, impl.settings_for(preset, scene, **overrides),
-                         PLAN.restricted(impl.effects))
+    result = impl.render(scene, fast_settings(backend, scene), PLAN.restricted(impl.effects))
     return {k: v.data for k, v in result.aovs.items()}
 
 

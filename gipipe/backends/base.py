@@ -1,4 +1,4 @@
-"""The one shape every backend has (see ../../shared/STYLE.md, "One module per backend").
+"""The one shape every backend has (docs/contributing.md, "Backends").
 
 A backend is a class with a ``name``, a frozen ``Settings`` dataclass, named ``presets``, the set
 of effects it can produce, and ``_render(scene, settings, plan, *, ao_radius) -> RenderResult``,
@@ -583,6 +583,25 @@ class RenderResult:
 # The backend
 # --------------------------------------------------------------------------------------------
 
+@dataclass(frozen=True)
+class ContractProfile:
+    """How the contract tests (tests/test_conventions.py) render a backend: the cheapest
+    settings that still show every convention, and what they may ask of those renders. A
+    backend declares its own (`Backend.contract_profile`), so a new one is tested the day it is
+    registered with no edit to a shared test file."""
+
+    preset: str = "default"
+    overrides: Mapping[str, Any] = field(default_factory=dict)   # as ``--set``: fewer samples
+    # How much AO a nearby occluder must at least take off a lone plane there: ray-traced AO
+    # sees the ~0.2 the geometry gives, screen-space AO at a low preset a few percent, which
+    # still tells a drawn occluder from an undrawn one (AO exactly 1).
+    ao_drop: float = 0.02
+
+    def settings(self, backend: "Backend", scene=None) -> Settings:
+        """``backend``'s settings for this profile (on ``scene``'s stage attributes)."""
+        return backend.settings_for(self.preset, scene, **self.overrides)
+
+
 class Backend:
     """Interface every backend implements. Subclasses set the class attributes and `_render`.
 
@@ -603,6 +622,7 @@ class Backend:
     # cache, recorded jobs): bumped when a change alters its output for the same inputs. Every
     # declared version is part of every `gipipe.jobs.job_key`; None: nothing to declare.
     code_version: ClassVar[int | None] = None
+    contract_profile: ClassVar[ContractProfile] = ContractProfile()
 
     def settings_for(self, preset: str = "default", scene=None, *,
                      preset_values: Mapping[str, Any] | None = None,

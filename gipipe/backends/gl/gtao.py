@@ -64,8 +64,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from gipipe.backends.base import (Backend, RenderResult, Settings, ao_radius_setting,
-                                  frames_setting, setting, warmup_setting)
+from gipipe.backends.base import (Backend, ContractProfile, RenderResult, Settings,
+                                  ao_radius_setting, frames_setting, setting, warmup_setting)
 from gipipe.errors import GipipeError, SettingsError
 from gipipe.shot import frame_index
 
@@ -458,6 +458,8 @@ class GTAOBackend(Backend):
     shading: ClassVar[str] = "diffuse"
     screen_space = True
     description: ClassVar[str] = "GTAO (Jimenez et al. 2016, XeGTAO presets) on the moderngl G-buffer"
+    contract_profile: ClassVar[ContractProfile] = ContractProfile(
+        "low", {"frames": 1, "warmup": 0}, ao_drop=0.05)
 
     def check_available(self) -> None:
         from gipipe.backends.gl.context import get_context

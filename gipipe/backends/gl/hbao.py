@@ -2,9 +2,10 @@
 
 Bavoil, Sainz and Dimitrov 2008, "Image-Space Horizon-Based Ambient Occlusion" (SIGGRAPH 2008
 talk; ShaderX7 chapter), with the step, jitter and attenuation conventions of NVIDIA's HBAO
-samples; the method GTAO (`gipipe.backends.gl.gtao`) refines. In XeGTAO's split (STYLE.md): an
-`HBAOSettings` dataclass the user edits, an `HBAOConstants` struct the shader sees, and one pure
-function, `hbao_constants`, deriving the second from the first plus the camera and viewport. The
+samples; the method GTAO (`gipipe.backends.gl.gtao`) refines. In XeGTAO's split
+(docs/contributing.md, "Backends"): an `HBAOSettings` dataclass the user edits, an
+`HBAOConstants` struct the shader sees, and one pure function, `hbao_constants`, deriving the
+second from the first plus the camera and viewport. The
 algorithm is ``shaders/hbao.frag.glsl``; the blur and half-resolution upsample are the SSAO
 backends' (``blur.py``).
 

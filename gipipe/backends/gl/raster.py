@@ -42,8 +42,8 @@ from typing import ClassVar
 
 import numpy as np
 
-from gipipe.backends.base import (AOV_UNITS, Backend, RenderResult, Settings, frames_setting,
-                                  setting, warmup_setting)
+from gipipe.backends.base import (AOV_UNITS, Backend, ContractProfile, RenderResult, Settings,
+                                  frames_setting, setting, warmup_setting)
 from gipipe.backends.gl.context import (PassTimer, bind_textures, fullscreen_quad, get_context,
                                         is_software_renderer, load_program, renderer_name, timed)
 from gipipe.backends.gl.gbuffer import (GBUFFER_TARGETS, GBuffer, cutout_samplers, read_texture,
@@ -808,6 +808,8 @@ class RasterBackend(Backend):
     effects: ClassVar[frozenset] = frozenset({"direct", "emission"})
     shading: ClassVar[str] = "diffuse"     # Lambertian only (albedo / pi)
     description: ClassVar[str] = "moderngl G-buffer, exact area-light irradiance, PCF shadow maps"
+    contract_profile: ClassVar[ContractProfile] = ContractProfile("low", {"frames": 1,
+                                                                          "warmup": 0})
     presets: ClassVar[dict] = {
         "default": {},
         "low": {"shadow_map_size": 512, "shadow_samples": 1, "pcf_taps": 4, "pcf_radius": 1.0},

@@ -51,8 +51,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from gipipe.backends.base import (Backend, RenderResult, Settings, ao_radius_setting,
-                                  frames_setting, setting, warmup_setting)
+from gipipe.backends.base import (Backend, ContractProfile, RenderResult, Settings,
+                                  ao_radius_setting, frames_setting, setting, warmup_setting)
 from gipipe.backends.gl import blur as filters
 from gipipe.backends.gl.blur import ambient_of
 from gipipe.errors import GipipeError, SettingsError
@@ -230,6 +230,8 @@ class ScreenSpaceBackend(Backend):
     """The frame loop and G-buffer plumbing common to ``ssao``, ``ssdo`` and ``hbao``."""
 
     shading: ClassVar[str] = "diffuse"     # the raster pass' Lambertian shading
+    contract_profile: ClassVar[ContractProfile] = ContractProfile(
+        "low", {"frames": 1, "warmup": 0}, ao_drop=0.02)
 
     def check_available(self) -> None:
         from gipipe.backends.gl.context import get_context

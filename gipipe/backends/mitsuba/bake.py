@@ -57,7 +57,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gipipe.backends.base import Backend, RenderResult, Settings, ao_radius_setting, setting
+from gipipe.backends.base import (Backend, ContractProfile, RenderResult, Settings,
+                                  ao_radius_setting, setting)
 from gipipe.errors import BackendUnavailable, GipipeError
 
 BAKE_VERSION = 9              # bump when a change alters baked values (invalidates caches);
@@ -949,6 +950,8 @@ class BakeBackend(Backend):
     monte_carlo = True
     description = "Mitsuba-baked lightmaps (AO, direct and indirect irradiance) drawn in moderngl"
     code_version = BAKE_VERSION
+    contract_profile = ContractProfile("low", {"ao_samples": 128, "light_samples": 16,
+                                               "indirect_samples": 8, "frames": 1}, ao_drop=0.08)
 
     def check_available(self) -> None:
         from gipipe.llvm import LLVMNotFound, require_libllvm

@@ -30,7 +30,8 @@ from typing import ClassVar
 
 import numpy as np
 
-from gipipe.backends.base import Backend, RenderResult, Settings, ao_radius_setting, setting
+from gipipe.backends.base import (Backend, ContractProfile, RenderResult, Settings,
+                                  ao_radius_setting, setting)
 from gipipe.backends.mitsuba.cache import REFERENCE_VERSION
 from gipipe.effects import AO_DEFINITION, DEFAULT_AO_RADIUS_FRACTION, EFFECTS
 from gipipe.errors import BackendUnavailable
@@ -92,6 +93,8 @@ class ReferenceBackend(Backend):
     effects: ClassVar[frozenset[str]] = frozenset(EFFECTS)
     monte_carlo = True
     description: ClassVar[str] = "Mitsuba 3 path tracer with per-pixel variance (the reference)"
+    contract_profile: ClassVar[ContractProfile] = ContractProfile(
+        "preview", {"spp": 64, "bounces": 2, "cache_dir": "off"}, ao_drop=0.08)
     code_version: ClassVar[int] = REFERENCE_VERSION
 
     def principled_materials(self, scene, settings) -> list[str]:
