@@ -22,8 +22,9 @@ ROOT = Path(__file__).resolve().parents[1] / PACKAGE
 
 # Loops known to remain, each a set of modules a strongly connected component may stay within
 # (it may shrink as the loop is taken apart, never grow, and no other loop may appear).
-# score -> report -> sweep -> score, and temporal/distributed reach back up to score: the
-# scoring layer's loop, being taken apart with the file-format modules under gipipe/io/.
+# The scoring layer's loop: score imports report (rankings) and distributed (the Dask
+# executor), report imports sweep (pareto.csv) and temporal, and sweep, temporal and
+# distributed import score back.
 KNOWN_LOOPS: list[frozenset[str]] = [
     frozenset({"score", "distributed", "report", "sweep", "temporal"}),
 ]
@@ -193,6 +194,9 @@ def test_loop_finder_finds_a_loop():
 
 
 if __name__ == "__main__":
+    import signal
+
+    signal.signal(signal.SIGPIPE, signal.SIG_DFL)   # quiet under `| head`
     edges = imports()
     found = loops(edges)
     print(f"{len(edges)} package-internal imports, {sum(e.in_function for e in edges)} inside "
