@@ -20,9 +20,11 @@ whose record has the same key, so a killed batch resumes to the output an uninte
 writes; two processes on one ``DIR`` take the lock, so no job runs twice at once.
 
 `job_key` is the one key function: a sha256 of the inputs the caller names plus `code_versions`
-(the gipipe version, ``REFERENCE_VERSION``, ``BAKE_VERSION``). Job records, the reference cache
-(`gipipe.backends.mitsuba.cache`), the bake's lightmaps and Dask task names are keyed by it, so
-bumping any code version invalidates every one of them.
+(the gipipe version and the ``code_version`` each backend declares: the reference's
+``REFERENCE_VERSION``, the bake's ``BAKE_VERSION``; this module asks the registry and imports
+no backend). Job records, the reference cache (`gipipe.backends.mitsuba.cache`), the bake's
+lightmaps and Dask task names are keyed by it, so bumping any code version invalidates every
+one of them.
 
 Executors. `run_local` runs each stage's root, then its jobs, on the calling thread: first those
 no other process holds, then it waits for the rest. `run_dask` submits each root, then the jobs
@@ -37,6 +39,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import functools
 import hashlib
 import json
 import os
@@ -49,6 +52,8 @@ from typing import Any, Callable, NamedTuple, Protocol
 
 import numpy as np
 
+from gipipe import __version__
+from gipipe.backends.registry import available_backends, get_backend
 from gipipe.errors import GipipeError
 from gipipe.io.atomic import write_json
 from gipipe.io.outputs import safe_name
@@ -70,18 +75,26 @@ class JobId(NamedTuple):
     backend: str
     preset: str
     frame: str | None = None   # a shot's frame label (`gipipe.shot.frame_label`)
+    # A reference job's own sample count (sweep's convergence line): a parameter its preset
+    # label (``spp<n>``) already tells apart, so it joins the record, not the path or label.
+    spp: int | None = None
+
+    @property
+    def place(self) -> tuple:
+        """The fields that name the job (every field but `spp`), for its path and label."""
+        return self[:4]
 
     @property
     def label(self) -> str:
         """"backend/preset" (and every further field that is set), for logs and failures."""
-        return "/".join(str(v) for v in self[1:] if v is not None)
+        return "/".join(str(v) for v in self.place[1:] if v is not None)
 
     def fields(self) -> dict[str, Any]:
         return {k: v for k, v in self._asdict().items() if v is not None}
 
     def paths(self, out: str | Path) -> tuple[Path, Path]:
         """(record, lock) paths; every part `safe_name`-d so nothing lands outside ``out``."""
-        parts = [safe_name(str(v)) for v in self if v is not None]
+        parts = [safe_name(str(v)) for v in self.place if v is not None]
         base = Path(out) / JOBS_DIR / Path(*parts[:-1])
         return base / f"{parts[-1]}.json", base / f".{parts[-1]}.lock"
 
@@ -92,12 +105,21 @@ def job_paths(out: str | Path, *job) -> tuple[Path, Path]:
 
 
 def code_versions() -> dict[str, Any]:
-    """The versions of the code whose change changes a job's output for the same inputs."""
-    from gipipe import __version__
-    from gipipe.backends.mitsuba.bake import BAKE_VERSION
-    from gipipe.backends.mitsuba.cache import REFERENCE_VERSION
+    """The versions of the code whose change changes a job's output for the same inputs: the
+    gipipe version and each registered backend's declared ``code_version`` (`Backend`), by
+    backend name."""
+    versions: dict[str, Any] = {"gipipe": __version__}
+    for name in _versioned_backends():
+        versions[name] = get_backend(name).code_version
+    return versions
 
-    return {"gipipe": __version__, "reference": REFERENCE_VERSION, "bake": BAKE_VERSION}
+
+@functools.lru_cache(maxsize=None)
+def _versioned_backends() -> tuple[str, ...]:
+    """The registered backends that declare a code version (the set is fixed for a process;
+    the versions themselves are read on every key)."""
+    return tuple(name for name in sorted(available_backends())
+                 if get_backend(name).code_version is not None)
 
 
 def job_key(**inputs: Any) -> str:
@@ -386,9 +408,11 @@ def task_name(kind: str, path: str, open_graph, job: JobId | None = None) -> str
         version = [stat.st_mtime_ns, stat.st_size]
     except OSError:  # the client need not see the stage; the worker reports it
         version = None
+    job = None if job is None else JobId(*job)
     key = job_key(kind=kind, stage_file=path, stage_version=version, graph=repr(open_graph),
-                  job=None if job is None else list(job))
-    label = kind if job is None else "-".join([kind, *(str(v) for v in job[1:] if v is not None)])
+                  job=None if job is None else list(job.place if job.spp is None else job))
+    label = kind if job is None else \
+        "-".join([kind, *(str(v) for v in job.place[1:] if v is not None)])
     return f"gipipe-{label}-{Path(path).stem}-{key}"
 
 

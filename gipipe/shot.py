@@ -277,7 +277,7 @@ def stage_shot(path: str | Path, frames: str | None = None) -> Shot | None:
     naming it)."""
     if frames is not None and frames != STAGE_RANGE:
         return Shot(parse_frames(frames), "--frames")
-    from gipipe.scene import open_stage
+    from gipipe.scene.layers import open_stage
 
     stage = open_stage(Path(path))
     found = _time_range(stage, path)

@@ -2,9 +2,10 @@
 
 Bavoil, Sainz and Dimitrov 2008, "Image-Space Horizon-Based Ambient Occlusion" (SIGGRAPH 2008
 talk; ShaderX7 chapter), with the step, jitter and attenuation conventions of NVIDIA's HBAO
-samples; the method GTAO (`gipipe.backends.gl.gtao`) refines. In XeGTAO's split (STYLE.md): an
-`HBAOSettings` dataclass the user edits, an `HBAOConstants` struct the shader sees, and one pure
-function, `hbao_constants`, deriving the second from the first plus the camera and viewport. The
+samples; the method GTAO (`gipipe.backends.gl.gtao`) refines. In XeGTAO's split
+(docs/contributing.md, "Backends"): an `HBAOSettings` dataclass the user edits, an
+`HBAOConstants` struct the shader sees, and one pure function, `hbao_constants`, deriving the
+second from the first plus the camera and viewport. The
 algorithm is ``shaders/hbao.frag.glsl``; the blur and half-resolution upsample are the SSAO
 backends' (``blur.py``).
 
@@ -80,7 +81,6 @@ from gipipe.backends.base import RenderResult, Settings, ao_radius_setting, sett
 from gipipe.backends.gl import blur as filters
 from gipipe.backends.gl.ssao import (ScreenSpaceBackend, ScreenSpaceSettings, ao_passes,
                                      blur_and_upsample, read_outputs)
-from gipipe.errors import SettingsError
 
 # ---- Defaults, each with why -----------------------------------------------------------------
 # NVIDIA's D3D11 HBAO sample: 8 directions x 6 steps (NUM_DIRECTIONS, NUM_STEPS).
@@ -165,10 +165,9 @@ def hbao_constants(settings: HBAOSettings, projection: np.ndarray, size: tuple[i
     """Settings + camera + viewport -> the constants the shader sees (no GL, no side effects).
 
     projection: (4, 4) clip-from-view matrix of the G-buffer (no shear); size: (w, h) of the AO
-    target in pixels; radius: the AO radius in world units (`gipipe.backends.gl.ssao.ao_radius`).
+    target in pixels; radius: the AO radius in world units, as `Backend.render` resolved it
+    (`gipipe.backends.base.Backend.ao_radius`, which refuses one that is not a positive length).
     """
-    if not (math.isfinite(radius) and radius > 0):
-        raise SettingsError(f"HBAOSettings: AO radius {radius} is not a positive length")
     w, h = (int(x) for x in size)
     # x_ndc = p00 x / -z (perspective) or p00 x (+ offset): one pixel is 2 / (p00 w) wide at depth
     # 1 (or everywhere), so R spans R p00 w / 2 pixels there.

@@ -43,8 +43,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gipipe.backends.base import (Backend, RenderResult, Settings, frames_setting, setting,
-                                  warmup_setting)
+from gipipe.backends.base import (Backend, ContractProfile, RenderResult, Settings,
+                                  frames_setting, setting, warmup_setting)
+from gipipe.backends.mitsuba.probes import PROBES_VERSION
 from gipipe.backends.passes import Pass, PassGraph
 
 VISIBILITY_MODES = ("none", "chebyshev")
@@ -186,6 +187,10 @@ class ProbesBackend(Backend):
     # Not a Monte Carlo image: the bake is seeded (its seed is part of what is scored, as a
     # screen-space kernel's is), the image carries no variance, and its direct light is raster's.
     monte_carlo = False
+    code_version = PROBES_VERSION   # part of every job key: a changed bake rescores
+    # The contract tests' cheap bake: fewer rays and bounces than "low", one timed frame.
+    contract_profile = ContractProfile("low", {"rays": 64, "light_samples": 4, "bounces": 2,
+                                               "frames": 1, "warmup": 0})
     description = ("irradiance probes (SH L2, Mitsuba-baked) with DDGI's visibility, drawn in "
                    "moderngl over raster's direct light")
 

@@ -52,9 +52,10 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from gipipe.backends.base import (Backend, RenderResult, Settings, ao_radius_setting,
-                                  frames_setting, setting, warmup_setting)
+from gipipe.backends.base import (Backend, ContractProfile, RenderResult, Settings,
+                                  ao_radius_setting, frames_setting, setting, warmup_setting)
 from gipipe.backends.gl import blur as filters
+from gipipe.backends.gl.blur import ambient_of
 from gipipe.errors import GipipeError, SettingsError
 from gipipe.shot import frame_index
 
@@ -230,6 +231,8 @@ class ScreenSpaceBackend(Backend):
     """The frame loop and G-buffer plumbing common to ``ssao``, ``ssdo`` and ``hbao``."""
 
     shading: ClassVar[str] = "diffuse"     # the raster pass' Lambertian shading
+    contract_profile: ClassVar[ContractProfile] = ContractProfile(
+        "low", {"frames": 1, "warmup": 0}, ao_drop=0.02)
 
     def check_available(self) -> None:
         from gipipe.backends.gl.context import get_context
@@ -552,14 +555,6 @@ def blur_and_compose(targets, raw, key, gbuffer, lighting, settings, radius: flo
                         for name, texture in composed.items()})
     outputs["emission"] = (gbuffer.emission, slice(0, 3))
     return outputs, fused
-
-
-def ambient_of(targets, lighting):
-    """The raster pass' per-pixel dome ambient E(n) / pi (`DirectLighting.ambient`), or a
-    black texture without one."""
-    if lighting is None or lighting.ambient is None:
-        return targets.constant()
-    return lighting.ambient
 
 
 def composite(targets, gbuffer, lighting, effect, packed: bool, mode: str, aovs,

@@ -57,8 +57,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gipipe.backends.base import (Backend, RenderResult, Settings, ao_radius_setting,
-                                  resolve_ao_radius, setting)
+from gipipe.backends.base import (Backend, ContractProfile, RenderResult, Settings,
+                                  ao_radius_setting, setting)
 from gipipe.errors import BackendUnavailable, GipipeError
 
 BAKE_VERSION = 10             # bump when a change alters baked values (invalidates caches);
@@ -114,7 +114,7 @@ class BakeSettings(Settings):
     bounces: int = setting(3, range=f"[0, {MAX_BOUNCES}]",
                            doc="indirect bounces; 0 = no indirect light")
     ao_radius: float = ao_radius_setting()
-    seed: int = setting(0, range="[0, inf)", doc="sampler seed")
+    seed: int = setting(0, range="[0, inf)", role="seed", doc="sampler seed")
     memory_budget_mb: float = setting(256.0, unit="MiB", range="(0, inf)",
                                       doc="Dr.Jit memory for one batch of texels x samples")
     output_dir: str = setting("", stage=False, doc="DIR of the output contract: lightmaps are "
@@ -734,7 +734,8 @@ def bake_lightmaps(scene, settings: BakeSettings, channels,
     channels: names from `CHANNELS`. Each channel is cached under its own content hash
     (`channel_keys`): in this process always, and in DIR/<stage>/bake/<preset>/lightmaps when
     ``settings.output_dir`` is set. Only channels whose hash changed are baked again.
-    ao_radius: world units, as `Backend.render` resolved it; None = resolve it here.
+    ao_radius: world units, as `Backend.render` resolved it; None = by the same rule
+    (`Backend.ao_radius`), for a caller outside the template.
     """
     from gipipe.backends.mitsuba import atlas as atlas_mod
 
@@ -767,7 +768,7 @@ def bake_lightmaps(scene, settings: BakeSettings, channels,
     atlas, atlas_ms = entry
     log += atlas.notes
 
-    radius = resolve_ao_radius(s.ao_radius, scene.ao_radius) if ao_radius is None else ao_radius
+    radius = Backend.ao_radius(scene, s) if ao_radius is None else ao_radius
     keys = channel_keys(scene, s, atlas_key, radius)
     baker = None
     out: dict[str, Lightmap] = {}
@@ -959,6 +960,9 @@ class BakeBackend(Backend):
     shading = "diffuse"      # lightmaps hold irradiance; drawn times albedo (Lambertian)
     monte_carlo = True
     description = "Mitsuba-baked lightmaps (AO, direct and indirect irradiance) drawn in moderngl"
+    code_version = BAKE_VERSION
+    contract_profile = ContractProfile("low", {"ao_samples": 128, "light_samples": 16,
+                                               "indirect_samples": 8, "frames": 1}, ao_drop=0.08)
 
     def check_available(self) -> None:
         from gipipe.llvm import LLVMNotFound, require_libllvm
