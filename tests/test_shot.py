@@ -121,9 +121,9 @@ def test_metrics_csv_keeps_frames_apart_and_reads_schema_2(tmp_path):
                                               dict(base, frame="mean"), dict(base)])
     rows = read_metrics(path)
     assert [r["frame"] for r in rows] == [None, "f0000", "f0001", "mean"]
-    assert {r["schema"] for r in rows} == {SCHEMA} and SCHEMA == 3
-    old = tmp_path / "old.csv"    # a schema-2 file: no frame column
-    lines = path.read_text().splitlines()
+    assert {r["schema"] for r in rows} == {SCHEMA} and SCHEMA == 4
+    old = tmp_path / "old.csv"    # a schema-2 file: no frame column, settings inline
+    lines = path.read_text().replace("settings_id", "settings").splitlines()
     header = lines[0].split(",")
     keep = [i for i, c in enumerate(header) if c != "frame"]
     old.write_text("\n".join(",".join(line.split(",")[i] for i in keep)

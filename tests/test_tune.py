@@ -86,7 +86,9 @@ def test_score_with_a_preset_file_labels_its_rows_with_the_stem(tmp_path, cli):
     code, out, err = cli("score", CORNELL, "--preset", path, "--resolution", "16x16",
                          "--spp", "4", "--no-flip", "--out", tmp_path / "out")
     assert code == 0, err
-    rows = [r for r in read_csv(tmp_path / "out" / "metrics.csv")
+    from gipipe.io.csv import read_metrics
+
+    rows = [r for r in read_metrics(tmp_path / "out" / "metrics.csv")
             if r["backend"] not in ("reference", "reference-noise")]
     assert rows and {(r["backend"], r["preset"]) for r in rows} == {("gtao", "wide")}
     assert '"slices": 4' in rows[0]["settings"] and '"steps": 2' in rows[0]["settings"]

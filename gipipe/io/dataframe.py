@@ -4,7 +4,8 @@ Columns keep `gipipe.io.csv`'s names and get the types they mean: the key column
 backend, preset, aov, region, metric) ``category``; ``value``, ``time_ms``, ``bake_ms``,
 ``reference_rel_stderr`` (and any other float column) ``float64`` with NaN where the CSV cell is
 empty; ``width``, ``height``, ``reference_spp`` nullable ``Int64``; ``resolved`` nullable
-``boolean``; ``settings`` and ``gipipe_version`` ``string``. The file is read and validated by
+``boolean``; ``settings`` (joined back from the settings table, JSON text), ``settings_id``
+and ``gipipe_version`` ``string``. The file is read and validated by
 `gipipe.io.csv.read_metrics`, so a malformed one is the same one-line error.
 """
 from __future__ import annotations
@@ -28,8 +29,8 @@ def read_metrics_frame(path: str | os.PathLike):
     if path.is_dir():
         path = path / "metrics.csv"
     rows = metrics_csv.read_metrics(path)
-    columns = [c for c in metrics_csv.COLUMNS if any(c in r for r in rows)] if rows else \
-        list(metrics_csv.COLUMNS)
+    columns = [c for c in metrics_csv.ROW_COLUMNS if any(c in r for r in rows)] if rows else \
+        list(metrics_csv.ROW_COLUMNS)
     frame = pd.DataFrame({c: [r.get(c) for r in rows] for c in columns})
     # The CSV module's own lists of numeric columns: one owner of which column is which type.
     floats, ints = metrics_csv._FLOATS, metrics_csv._INTS
