@@ -4,6 +4,7 @@ table is one line naming it."""
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 
@@ -94,3 +95,46 @@ def test_the_pandas_reader_gives_the_same_error(tmp_path):
     settings_path(write_metrics(tmp_path / "metrics.csv", _rows())).unlink()
     with pytest.raises(GipipeError, match=r"settings\.json: not found"):
         gipipe.read_metrics(tmp_path)
+
+
+# --------------------------------------------------------------------------------------------
+# docs/scoring.md documents every column the four output files have
+# --------------------------------------------------------------------------------------------
+
+def _documented(heading: str) -> list[str]:
+    """The names in the first column of the first table under the docs/scoring.md heading
+    that starts with ``heading`` (every `name` in a cell such as "`width`, `height`")."""
+    from conftest import ROOT
+
+    text = (ROOT / "docs" / "scoring.md").read_text()
+    section = text[text.index("\n" + heading):]
+    table = re.search(r"\n(\|[^\n]*\|\n\|[-| ]+\|\n(?:\|[^\n]*\|\n)+)", section).group(1)
+    names = []
+    for line in table.splitlines()[2:]:
+        names += re.findall(r"`([^`]+)`", line.split("|")[1])
+    return names
+
+
+def test_docs_document_every_column_that_is_written(tmp_path):
+    from gipipe.backends.registry import available_backends
+    from gipipe.render import render_scene, write_result
+    from gipipe.scene.loader import load_stage
+    from gipipe.score import REFERENCE, write_rankings
+    from gipipe.sweep import write_pareto
+
+    from conftest import ROOT
+
+    def header(path):
+        return path.read_text().splitlines()[0].split(",")
+
+    assert sorted(_documented("## `metrics.csv`")) == \
+        sorted(header(write_metrics(tmp_path / "metrics.csv", _rows())))
+    assert sorted(_documented("## `rankings.csv`")) == \
+        sorted(header(write_rankings(tmp_path / "rankings.csv", [])))
+    assert sorted(_documented("## `gipipe sweep")) == \
+        sorted(header(write_pareto(tmp_path / "pareto.csv", [])))
+    backend = next(n for n in sorted(available_backends()) if n != REFERENCE)
+    scene = load_stage(ROOT / "stages" / "lone_plane.usda", resolution=(8, 8))
+    folder = write_result(render_scene(scene, backend), tmp_path, "lone_plane")
+    assert sorted(_documented("### `timings.json`")) == \
+        sorted(json.loads((folder / "timings.json").read_text()))

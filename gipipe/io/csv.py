@@ -1,45 +1,7 @@
-"""The tidy metrics table: one row per (stage, backend, preset, aov, region, metric).
+"""The tidy metrics table: one row per (stage, backend, preset, aov, region, frame, metric).
 
-=========================  ====================================================================
-column                     meaning
-=========================  ====================================================================
-stage                      stage name (file stem)
-backend, preset            who produced the image (``reference-noise``: the reference against
-                           an independent render of itself, its noise floor)
-aov                        ``ao``, ``direct``, ``indirect``, ``emission``, ``beauty``
-region                     ``all`` pixels, ``surfaces`` (no background, emitter or light shape),
-                           or ``edges`` (a band around depth discontinuities)
-metric, value              see `gipipe.metrics` (value is a float; never NaN/Inf in a score);
-                           ``mse_debiased``, ``mse_stderr``: MSE minus the reference's noise,
-                           and its standard error
-time_ms                    the backend's per-frame render time, ms (without any bake)
-bake_ms                    one-off precomputation time, ms (0 when there is none)
-width, height              pixels
-settings_id                key of the backend's resolved settings in the settings table beside
-                           the file (`settings_path`; schema 4). Reading joins the table back:
-                           every row read has ``settings``, the settings as JSON text
-reference_spp              samples per pixel of the reference
-reference_rel_stderr       relative standard error of the reference for this AOV
-reference_non_finite       non-finite values the reference replaced by 0 in this AOV (biased
-                           pixels; `gipipe gate` fails a row where it is above 0)
-gipipe_version             version that wrote the row
-resolved                   ``true`` when the reference's noise moves the error by under 10 %
-                           (MSE: mse_stderr < 0.1 mse_debiased, inherited by RMSE/PSNR; band
-                           metrics: noise_band < 0.1 error); empty for noise rows
-noise_band                 relmse/smape/ssim/flip rows: |metric vs reference 1 - metric vs
-                           reference 2| (empty elsewhere)
-schema                     `SCHEMA` of the file (4 moves the settings JSON of every row into the
-                           settings table, ``settings_id``; 3 adds ``frame`` and the flicker rows; 2 adds
-                           region ``surfaces``, the debiased MSE rows, noise_band and this
-                           column; 1 had none of them)
-reference_materials        ``diffuse`` or ``principled``: the materials of the reference the row
-                           was scored against (`gipipe.score`, Materials)
-frame                      a shot's frame label (``f0003``, `gipipe.shot.frame_label`), or the
-                           shot's aggregates over its frames: ``mean`` and ``worst``; flicker
-                           rows (metrics ``flicker``, ``flicker_floor``) carry the later frame
-                           of their pair, or ``shot`` for the whole shot; empty for a stage that
-                           is not a shot (schema 3)
-=========================  ====================================================================
+Every column, its unit and meaning: docs/scoring.md, "`metrics.csv`" (`COLUMNS` is the file's
+header; tests/test_metrics_file.py checks that page's table against it).
 
 Files are written atomically (`gipipe.io.atomic`), the settings table first. Reading validates the
 header: an unknown or a missing column is an error naming the file, and so is a ``settings_id``
