@@ -10,8 +10,8 @@ never from the cache: their render time is the point). Then:
                         flicker (a shot's: its error is the mean over frames, flicker the
                         whole shot's `gipipe.temporal` flicker; empty for a single frame)
     DIR/plots/<stage>_<aov>_<metric>.png / .svg
-                        error vs time, log-log: each backend's presets joined, the Pareto front
-                        (dashed), the reference's measured convergence and its ideal
+                        error vs time, log-log: each backend's presets joined (a marker
+                        per preset, named in the legend), the Pareto front (dashed), the reference's measured convergence and its ideal
                         error ~ spp^-p line (p = 1 for squared errors, 1/2 otherwise), which
                         shows the time at which ray tracing overtakes each approximation.
                         A shot's points have marker area proportional to their flicker, the
@@ -121,8 +121,17 @@ def _spp(preset: str) -> int | None:
     return int(preset[3:]) if preset.startswith("spp") and preset[3:].isdigit() else None
 
 
-def plot_pareto(points: list[dict], folder: Path) -> list[Path]:
-    """One log-log plot per (stage, aov, metric in PLOT_METRICS); PNG and SVG. Returns paths."""
+# One marker per preset of a backend (the colour is the backend's): each point is named in the
+# legend, never by a label beside it, so presets that land on one spot stay readable.
+PRESET_MARKERS = ("o", "s", "^", "D", "v", "P", "X", "<", ">", "*", "h", "p")
+LEGEND_ROWS = 22   # legend entries per column beside the plot (7 pt text on a 4.4 inch figure)
+
+
+def plot_pareto(points: list[dict], folder: Path,
+                reference_spp: dict[str, int] | None = None) -> list[Path]:
+    """One log-log plot per (stage, aov, metric in PLOT_METRICS); PNG and SVG. Returns paths.
+    reference_spp: stage -> spp of each of the two references the errors are measured against
+    (named on the error axis)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -134,50 +143,9 @@ def plot_pareto(points: list[dict], folder: Path) -> list[Path]:
         if p["metric"] in PLOT_METRICS:
             groups.setdefault((p["stage"], p["aov"], p["metric"]), []).append(p)
     for (stage, aov, metric), group in sorted(groups.items()):
-        positive = [p for p in group if p["error"] > 0]
-        if len(positive) < 2:
+        fig = pareto_figure(stage, aov, metric, group, (reference_spp or {}).get(stage))
+        if fig is None:
             continue
-        fig, ax = plt.subplots(figsize=(6.4, 4.4), dpi=110)
-        backends = sorted({p["backend"] for p in positive}, key=lambda b: (b == REFERENCE, b))
-        most_flicker = max((p["flicker"] for p in positive if p.get("flicker") is not None),
-                           default=0.0)
-        for backend in backends:
-            line = sorted((p for p in positive if p["backend"] == backend),
-                          key=lambda p: p["time_ms"])
-            t = [p["time_ms"] for p in line]
-            e = [p["error"] for p in line]
-            style = dict(marker="s", color="black", lw=1.2) if backend == REFERENCE else \
-                dict(marker="o", lw=1.0)
-            (drawn,) = ax.plot(t, e, label=backend if backend != REFERENCE else
-                               "reference (measured)", **style)
-            sized = [p for p in line if p.get("flicker") is not None]
-            if sized and most_flicker > 0:
-                # A shot: marker area proportional to the run's flicker, the plot's largest
-                # FLICKER_MARKER_AREA (a steady run keeps its plain dot).
-                ax.scatter([p["time_ms"] for p in sized], [p["error"] for p in sized],
-                           s=[FLICKER_MARKER_AREA * p["flicker"] / most_flicker for p in sized],
-                           color=drawn.get_color(), alpha=0.35, zorder=drawn.get_zorder() + 1,
-                           gid="flicker")
-            for p in line:
-                ax.annotate(p["preset"], (p["time_ms"], p["error"]), fontsize=6,
-                            textcoords="offset points", xytext=(3, 3))
-        _ideal_reference_line(ax, [p for p in positive if p["backend"] == REFERENCE], metric,
-                              min(p["error"] for p in positive))
-        front = sorted((p for p in positive if p["on_front"]), key=lambda p: p["time_ms"])
-        if front:
-            ax.step([p["time_ms"] for p in front], [p["error"] for p in front], where="post",
-                    ls="--", color="grey", lw=1.0, label="Pareto front")
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        if most_flicker > 0:
-            ax.scatter([], [], s=FLICKER_MARKER_AREA, color="grey", alpha=0.35,
-                       label=f"area ~ flicker (largest {most_flicker:.3g})")
-        ax.set_xlabel("time per frame [ms]")
-        ax.set_ylabel(f"{metric} vs converged reference")
-        ax.set_title(f"{stage}: {aov}")
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=7)
-        fig.tight_layout()
         for suffix in (".png", ".svg"):
             path = folder / f"{safe_name(stage)}_{safe_name(aov)}_{safe_name(metric)}{suffix}"
             with atomic_path(path) as tmp:
@@ -187,10 +155,73 @@ def plot_pareto(points: list[dict], folder: Path) -> list[Path]:
     return written
 
 
+def pareto_figure(stage: str, aov: str, metric: str, group: list[dict],
+                  reference_spp: int | None = None):
+    """The matplotlib figure of one (stage, aov, metric) group of pareto points (None when
+    fewer than two have an error above 0): each backend a colour, its presets joined in time
+    order, each preset a marker named in the legend beside the axes; the reference's measured
+    ladder (its spp in the legend), its ideal convergence, the Pareto front."""
+    import matplotlib.pyplot as plt
+
+    positive = [p for p in group if p["error"] > 0]
+    if len(positive) < 2:
+        return None
+    fig, ax = plt.subplots(figsize=(8.4, 4.4), dpi=110, layout="constrained")
+    backends = sorted({p["backend"] for p in positive}, key=lambda b: (b == REFERENCE, b))
+    most_flicker = max((p["flicker"] for p in positive if p.get("flicker") is not None),
+                       default=0.0)
+    for backend in backends:
+        line = sorted((p for p in positive if p["backend"] == backend),
+                      key=lambda p: p["time_ms"])
+        t = [p["time_ms"] for p in line]
+        e = [p["error"] for p in line]
+        if backend == REFERENCE:
+            ladder = sorted(n for n in (_spp(p["preset"]) for p in line) if n)
+            (drawn,) = ax.plot(t, e, marker="s", color="black", lw=1.2,
+                               label=f"reference, measured at {', '.join(map(str, ladder))} spp")
+        else:
+            (drawn,) = ax.plot(t, e, lw=1.0)
+            presets = sorted({p["preset"] for p in line})
+            for p in sorted(line, key=lambda p: p["preset"]):
+                marker = PRESET_MARKERS[presets.index(p["preset"]) % len(PRESET_MARKERS)]
+                ax.plot([p["time_ms"]], [p["error"]], ls="", marker=marker, ms=6,
+                        color=drawn.get_color(), markeredgecolor="white", markeredgewidth=0.5,
+                        label=f"{backend} {p['preset']}")
+        sized = [p for p in line if p.get("flicker") is not None]
+        if sized and most_flicker > 0:
+            # A shot: marker area proportional to the run's flicker, the plot's largest
+            # FLICKER_MARKER_AREA (a steady run keeps its plain dot).
+            ax.scatter([p["time_ms"] for p in sized], [p["error"] for p in sized],
+                       s=[FLICKER_MARKER_AREA * p["flicker"] / most_flicker for p in sized],
+                       color=drawn.get_color(), alpha=0.35, zorder=drawn.get_zorder() + 1,
+                       gid="flicker")
+    _ideal_reference_line(ax, [p for p in positive if p["backend"] == REFERENCE], metric,
+                          min(p["error"] for p in positive))
+    front = sorted((p for p in positive if p["on_front"]), key=lambda p: p["time_ms"])
+    if front:
+        ax.step([p["time_ms"] for p in front], [p["error"] for p in front], where="post",
+                ls="--", color="grey", lw=1.0, label="Pareto front")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    if most_flicker > 0:
+        ax.scatter([], [], s=FLICKER_MARKER_AREA, color="grey", alpha=0.35,
+                   label=f"area ~ flicker (largest {most_flicker:.3g})")
+    ax.set_xlabel("time per frame [ms]")
+    against = f"the mean of 2 references at {reference_spp} spp" if reference_spp else \
+        "the reference"
+    ax.set_ylabel(f"{metric} vs {against}")
+    ax.set_title(f"{stage}: {aov}")
+    ax.grid(True, which="both", alpha=0.3)
+    entries = len(ax.get_legend_handles_labels()[1])
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0,
+              ncols=max(1, math.ceil(entries / LEGEND_ROWS)))
+    return fig
+
+
 def _ideal_reference_line(ax, reference_points: list[dict], metric: str,
                          lowest_error: float) -> None:
     """error = c * spp^-p, drawn against time. c comes from the lowest-spp point (the one the
-    converged reference's own noise disturbs least); ms per sample from the highest-spp point
+    full-spp reference's own noise disturbs least); ms per sample from the highest-spp point
     (the first render of a process also pays Mitsuba's kernel compilation). Drawn down to a
     third of the lowest error in the plot."""
     pts = sorted((p for p in reference_points if _spp(p["preset"])),
@@ -234,5 +265,10 @@ def run_sweep(stages, options: ScoreOptions, console=None) -> SweepSummary:
     points = pareto_points(summary.rows)
     out = Path(options.out)
     pareto_csv = write_pareto(out / "pareto.csv", points)
-    plots = plot_pareto(points, out / "plots")
+    reference_spp: dict[str, int] = {}
+    for row in summary.rows:
+        if row.get("reference_spp"):
+            reference_spp[row["stage"]] = max(reference_spp.get(row["stage"], 0),
+                                              int(row["reference_spp"]))
+    plots = plot_pareto(points, out / "plots", reference_spp)
     return SweepSummary(summary, pareto_csv, plots)

@@ -384,6 +384,49 @@ def test_sweep_runs_every_preset_and_the_reference_ladder(swept):
         assert (out / "plots" / f"wall_foot_ao_relmse{suffix}").stat().st_size > 1000
 
 
+def _overlapping_texts(fig) -> list[tuple[str, str]]:
+    """Pairs of visible, non-empty texts of ``fig`` whose drawn boxes intersect."""
+    from matplotlib.text import Text
+
+    renderer = fig.canvas.get_renderer()
+    texts = [t for t in fig.findobj(Text) if t.get_visible() and t.get_text().strip()]
+    boxes = [(t.get_text(), t.get_window_extent(renderer)) for t in texts]
+    return [(a, b) for i, (a, box_a) in enumerate(boxes) for b, box_b in boxes[i + 1:]
+            if box_a.overlaps(box_b)]
+
+
+@needs_reference
+def test_sweep_plot_names_every_point_without_overlap_and_states_the_reference_spp(swept):
+    """Every preset is named (in the legend, not beside its point), no two texts of the plot
+    overlap, also when every preset lands on one spot (presets that resolve to equal settings
+    do), and the error axis says which reference: two at the sweep's 16 spp."""
+    import matplotlib.pyplot as plt
+
+    from gipipe.report import _read_pareto
+    from gipipe.sweep import PLOT_METRICS, pareto_figure
+
+    out, backend = swept
+    points = [p for p in _read_pareto(out / "pareto.csv") if p["metric"] in PLOT_METRICS]
+    groups = {}
+    for p in points:
+        groups.setdefault((p["stage"], p["aov"], p["metric"]), []).append(p)
+    assert groups
+    for (stage, aov, metric), group in groups.items():
+        ours = [p for p in group if p["backend"] == backend]
+        one_spot = [dict(p, time_ms=ours[0]["time_ms"], error=ours[0]["error"])
+                    if p["backend"] == backend else p for p in group]
+        for drawn in (group, one_spot):
+            fig = pareto_figure(stage, aov, metric, drawn, 16)
+            fig.canvas.draw()
+            labels = fig.axes[0].get_legend_handles_labels()[1]
+            assert {f"{backend} {p['preset']}" for p in ours} <= set(labels)
+            assert "reference, measured at 1, 4, 16 spp" in labels
+            assert fig.axes[0].get_ylabel() == f"{metric} vs the mean of 2 references at 16 spp"
+            assert not _overlapping_texts(fig)
+            plt.close(fig)
+    assert "converged" not in (out / "plots" / "wall_foot_ao_relmse.svg").read_text()
+
+
 @needs_reference
 def test_sweep_of_a_shot_plots_flicker_as_the_third_quantity(tmp_path):
     """A shot's sweep: one Pareto point per run (the mean over frames) carrying the run's
