@@ -34,8 +34,10 @@ Ranking (`rank_runs`): lowest debiased MSE first. With ``DIR/rankings.csv`` (the
 comparisons, docs/scoring.md) each place says whether it beats the next one (``<``: decided at
 the file's Sidak-corrected level, with its z) or ties with it (``~``). Without it, the
 ``mse_debiased`` (else ``mse``) rows of ``metrics.csv``, with the ``resolved`` verdict as the
-confidence: an unresolved place is within the reference's noise and is not a ranking. The
-region is ``surfaces`` when the score has it, else ``all``.
+confidence: an unresolved error is one the reference's noise moves by 10 % or more
+(``mse_stderr`` >= 0.1 ``mse_debiased``, docs/scoring.md), so its place is not a ranking. An
+error within its standard error of zero is shown as "≈0 ± se". The region is ``surfaces`` when
+the score has it, else ``all``.
 """
 from __future__ import annotations
 

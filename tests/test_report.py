@@ -458,3 +458,57 @@ def test_a_merged_shot_shows_its_per_frame_plot_and_flicker_in_the_pareto(browse
         assert not errors, errors
     finally:
         page.close()
+
+
+@pytest.fixture(scope="module")
+def hallway_dir(tmp_path_factory):
+    """The hallway's direct light at 32x24 against two 16-spp references: the shadow-mapped
+    direct light is closer to the truth than the reference's noise can tell, so its debiased
+    MSE is within its standard error of zero (-0.0015 +- 0.0033 for raster, measured)."""
+    from conftest import registered_backends
+
+    out = tmp_path_factory.mktemp("hallway")
+    direct = registered_backends(lambda b: "direct" in b.effects and not b.monte_carlo)
+    assert direct, "no backend draws direct light"
+    code = main(["score", str(ROOT / "stages" / "hallway.usda"), "--backends", ",".join(direct),
+                 "--resolution", RES, "--spp", SPP, "--no-flip", "--out", str(out)])
+    assert code == 0
+    assert main(["report", str(out)]) == 0
+    return out
+
+
+@needs_browser
+@needs_reference
+def test_legend_states_todays_rule_and_an_error_within_its_stderr_reads_as_zero(browser,
+                                                                                 hallway_dir):
+    """The summary explains "unresolved" by metrics.csv's rule (the reference's noise moves the
+    error by 10 % or more), not by a retired one; every ranking cell whose debiased MSE is
+    within its standard error of zero reads "≈0 ± se" (its value still the sort key), every
+    other one its value."""
+    rows = read_metrics(hallway_dir / "metrics.csv")
+    page = Page(browser, hallway_dir)
+    try:
+        legend = page.js("document.querySelector('#summary p.dim').textContent")
+        assert "10 % or more" in legend and "10x" not in legend and "noise floor" not in legend
+        stage = "hallway"
+        page.page.locator(f"section.stage[data-stage='{stage}']").scroll_into_view_if_needed()
+        page.page.wait_for_selector(f"table.ranking[data-stage='{stage}']")
+        cells = page.js("""stage => Array.from(document.querySelectorAll(
+            `table.ranking[data-stage='${stage}'] tbody tr`)).map(r => [
+              r.closest('table').dataset.aov, r.dataset.run, r.cells[3].textContent,
+              Number(r.cells[3].dataset.sort)])""", stage)
+        value = {(r["aov"], f"{r['backend']}/{r['preset']}", r["metric"]): r["value"]
+                 for r in rows if r["region"] == "surfaces" and not r.get("frame")}
+        zeros = 0
+        for aov, run, text, sort_key in cells:
+            mse, se = value[aov, run, "mse_debiased"], value[aov, run, "mse_stderr"]
+            assert sort_key == pytest.approx(mse, rel=1e-12, abs=1e-300)
+            if se > 0 and abs(mse) <= se:
+                zeros += 1
+                assert text.startswith("\u22480 \u00b1 "), (aov, run, text)
+                assert float(text.split("\u00b1 ")[1]) == pytest.approx(se, rel=1e-3)
+            else:
+                assert "\u2248" not in text and float(text) == pytest.approx(mse, rel=1e-3)
+        assert zeros, "no error within its standard error of zero: the case this test needs"
+    finally:
+        page.close()

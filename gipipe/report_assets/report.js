@@ -84,10 +84,25 @@ function table(cls, headers, rows) {
 
 const runLabel = (run) => `${run.backend}/${run.preset}`;
 
+// The rule of metrics.csv's `resolved` (docs/scoring.md, "Standard errors, resolved"): the
+// reference's noise moves the error by under 10 %.
+const UNRESOLVED_TEXT = "the reference's noise moves this error by 10 % or more (its standard error is at least a tenth of it): more spp to quote it";
+
 function confidenceNode(entry) {
   if (entry.confident === true) return el("span", { class: "yes" }, "resolved");
-  if (entry.confident === false) return el("span", { class: "no", title: "error under 10x the reference's noise floor" }, "unresolved");
+  if (entry.confident === false) return el("span", { class: "no", title: UNRESOLVED_TEXT }, "unresolved");
   return "";
+}
+
+// An error within its standard error of zero (a debiased MSE may be below 0 when the error is
+// under the reference's noise) reads as zero, not as its noisy value; the value stays its sort
+// key and its title.
+function errorCell(entry) {
+  if (!entry) return cell(null);
+  const value = entry.value ?? null, se = entry.stderr;
+  if (typeof value === "number" && typeof se === "number" && se > 0 && Math.abs(value) <= se)
+    return cell(value, { node: el("span", { class: "zero", title: `${entry.metric} ${fmt(value)}: 0 within its standard error ${fmt(se)}` }, `\u22480 \u00b1 ${fmt(se)}`) });
+  return cell(value);
 }
 
 // --------------------------------------------------------------------------------------------
@@ -101,7 +116,7 @@ function renderSummary() {
   root.append(el("h2", {}, "Ranking per stage and AOV"));
   root.append(el("p", { class: "dim" },
     "Best first, by the error against the path-traced reference (", rankingMetricText(), "). ",
-    "\u201cunresolved\u201d: the error is under 10x the reference's own noise floor, so the place is not a ranking. ",
+    `\u201cunresolved\u201d: ${UNRESOLVED_TEXT}. \u201c\u22480 \u00b1 se\u201d: an error within its standard error of zero. `,
     "Click a header to sort, a row's view button to compare its images."));
   const overview = [];
   for (const stage of DATA.stages) {
@@ -110,9 +125,9 @@ function renderSummary() {
       const best = ranking[0], second = ranking[1];
       overview.push(el("tr", { "data-stage": stage.name, "data-aov": aov },
         cell(stage.name, { node: el("a", { href: `#stage-${stage.name}` }, stage.name) }), cell(aov),
-        cell(best ? `${best.backend}/${best.preset}` : null), cell(best ? best.value ?? null : null),
+        cell(best ? `${best.backend}/${best.preset}` : null), errorCell(best),
         best ? cell(best.next ? best.next.verdict : String(best.confident), { node: best.next ? nextNode(best) : confidenceNode(best) }) : cell(null),
-        cell(second ? `${second.backend}/${second.preset}` : null), cell(second ? second.value ?? null : null),
+        cell(second ? `${second.backend}/${second.preset}` : null), errorCell(second),
         cell(stage.reference_spp), cell(stage.reference_rel_stderr[aov]),
         el("td", {}, el("button", { class: "view", type: "button",
           onclick: () => viewer.show({ stage: stage.name, aov, b: best ? `${best.backend}/${best.preset}:image` : null }) }, "view"))));
@@ -243,7 +258,7 @@ function rankingTable(stage, aov, runsByLabel) {
     const label = `${entry.backend}/${entry.preset}`;
     const run = runsByLabel.get(label);
     const all = run ? regionMetrics(run) : {};
-    const cells = [cell(entry.rank), cell(entry.backend), cell(entry.preset), cell(entry.value)];
+    const cells = [cell(entry.rank), cell(entry.backend), cell(entry.preset), errorCell(entry)];
     if (hasStderr) cells.push(cell(entry.stderr));
     cells.push(cell(entry.confident === null ? null : String(entry.confident), { node: confidenceNode(entry) }));
     if (hasNext) cells.push(cell(entry.next ? `${entry.next.verdict} ${entry.next.z}` : null, { node: nextNode(entry) }));
