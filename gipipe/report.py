@@ -182,12 +182,13 @@ def _read_pareto(path: Path) -> list[dict]:
             points = []
             for line, p in enumerate(reader, start=2):
                 try:
-                    flicker = p.get("flicker") or None
+                    flicker, bake_ms = p.get("flicker") or None, p.get("bake_ms") or None
                     points.append({**p, "time_ms": float(p["time_ms"]),
                                    "error": float(p["error"]), "on_front": p["on_front"] == "true",
-                                   "flicker": None if flicker is None else float(flicker)})
+                                   "flicker": None if flicker is None else float(flicker),
+                                   "bake_ms": None if bake_ms is None else float(bake_ms)})
                 except (TypeError, ValueError):
-                    raise GipipeError(f"{path}:{line}: time_ms/error/flicker is not a "
+                    raise GipipeError(f"{path}:{line}: time_ms/error/flicker/bake_ms is not a "
                                       f"number") from None
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise GipipeError(f"{path}: cannot read: {exc}") from None

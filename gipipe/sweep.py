@@ -8,14 +8,16 @@ never from the cache: their render time is the point). Then:
     DIR/metrics.csv     every row, as `gipipe score` writes it
     DIR/pareto.csv      stage, backend, preset, aov, metric, time_ms, error, on_front,
                         flicker (a shot's: its error is the mean over frames, flicker the
-                        whole shot's `gipipe.temporal` flicker; empty for a single frame)
+                        whole shot's `gipipe.temporal` flicker; empty for a single frame),
+                        bake_ms (the one-off bake, empty when there is none)
     DIR/plots/<stage>_<aov>_<metric>.png / .svg
                         error vs time, log-log: each backend's presets joined (a marker
                         per preset, named in the legend), the Pareto front (dashed), the reference's measured convergence and its ideal
                         error ~ spp^-p line (p = 1 for squared errors, 1/2 otherwise), which
                         shows the time at which ray tracing overtakes each approximation.
                         A shot's points have marker area proportional to their flicker, the
-                        third quantity a shot trades.
+                        third quantity a shot trades. A baked run also shows its one-off bake:
+                        a hollow marker at the bake's time, joined to its per-frame point.
 
 A point is on the front when no other point of its (stage, aov, metric) is at least as fast and
 at least as accurate, and strictly better in one. Time is the per-frame ``time_ms`` (a bake's
@@ -39,8 +41,10 @@ from gipipe.score import ScoreOptions, ScoreSummary, run_score
 log = logging.getLogger("gipipe")
 
 PARETO_COLUMNS = ("stage", "backend", "preset", "aov", "metric", "time_ms", "error", "on_front",
-                  "flicker")
-PARETO_REQUIRED = PARETO_COLUMNS[:-1]   # a pareto.csv written before shots has no flicker
+                  "flicker", "bake_ms")
+# A pareto.csv written before shots has no flicker, one written before bakes were plotted no
+# bake_ms.
+PARETO_REQUIRED = PARETO_COLUMNS[:-2]
 # Metrics the front is computed for (lower is better); the plots show PLOT_METRICS.
 PARETO_METRICS = ("mse", "rmse", "relmse", "smape", "flip_ldr", "flip_hdr")
 PLOT_METRICS = ("relmse", "flip_ldr", "flip_hdr")
@@ -88,10 +92,13 @@ def pareto_points(rows: list[dict]) -> list[dict]:
             backend, preset = REFERENCE, f"spp{r['reference_spp']}"
         shot_flicker = flicker.get((r["stage"], r["backend"], r["preset"], r["aov"])) \
             if r.get("frame") == "mean" else None
+        bake_ms = r.get("bake_ms")
         points.append({"stage": r["stage"], "backend": backend, "preset": preset,
                        "aov": r["aov"], "metric": r["metric"], "time_ms": float(time_ms),
                        "error": float(r["value"]), "on_front": False,
-                       "flicker": None if shot_flicker is None else float(shot_flicker)})
+                       "flicker": None if shot_flicker is None else float(shot_flicker),
+                       "bake_ms": float(bake_ms) if bake_ms and math.isfinite(bake_ms) and
+                       bake_ms > 0 else None})
     groups: dict[tuple, list[dict]] = {}
     for p in points:
         groups.setdefault((p["stage"], p["aov"], p["metric"]), []).append(p)
@@ -109,10 +116,11 @@ def write_pareto(path: Path, points: list[dict]) -> Path:
     writer = csv.DictWriter(buffer, fieldnames=PARETO_COLUMNS, lineterminator="\n")
     writer.writeheader()
     for p in points:
-        flicker = p.get("flicker")
+        flicker, bake_ms = p.get("flicker"), p.get("bake_ms")
         writer.writerow({**p, "time_ms": repr(p["time_ms"]), "error": repr(p["error"]),
                          "on_front": "true" if p["on_front"] else "false",
-                         "flicker": "" if flicker is None else repr(flicker)})
+                         "flicker": "" if flicker is None else repr(flicker),
+                         "bake_ms": "" if bake_ms is None else repr(bake_ms)})
     write_text(path, buffer.getvalue())
     return path
 
@@ -187,6 +195,14 @@ def pareto_figure(stage: str, aov: str, metric: str, group: list[dict],
                 ax.plot([p["time_ms"]], [p["error"]], ls="", marker=marker, ms=6,
                         color=drawn.get_color(), markeredgecolor="white", markeredgewidth=0.5,
                         label=f"{backend} {p['preset']}")
+                if p.get("bake_ms"):
+                    # The one-off bake beside the per-frame cost: same error, the bake's time.
+                    ax.plot([p["time_ms"], p["bake_ms"]], [p["error"], p["error"]], ls=":",
+                            lw=0.8, color=drawn.get_color())
+                    ax.plot([p["bake_ms"]], [p["error"]], ls="", marker=marker, ms=6,
+                            mfc="none", color=drawn.get_color(), gid="bake",
+                            label=f"{backend} {p['preset']}: one-off bake "
+                                  f"{p['bake_ms'] / 1000:.3g} s")
         sized = [p for p in line if p.get("flicker") is not None]
         if sized and most_flicker > 0:
             # A shot: marker area proportional to the run's flicker, the plot's largest

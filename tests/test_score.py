@@ -367,7 +367,7 @@ def test_sweep_runs_every_preset_and_the_reference_ladder(swept):
     with open(out / "pareto.csv") as handle:
         points = list(csv.DictReader(handle))
     assert points and set(points[0]) == {"stage", "backend", "preset", "aov", "metric",
-                                         "time_ms", "error", "on_front", "flicker"}
+                                         "time_ms", "error", "on_front", "flicker", "bake_ms"}
     assert {p["flicker"] for p in points} == {""}      # single frames have no flicker
     presets = {p["preset"] for p in points if p["backend"] == backend}
     assert presets == set(get_backend(backend).presets)
@@ -425,6 +425,38 @@ def test_sweep_plot_names_every_point_without_overlap_and_states_the_reference_s
             assert not _overlapping_texts(fig)
             plt.close(fig)
     assert "converged" not in (out / "plots" / "wall_foot_ao_relmse.svg").read_text()
+
+
+@needs_reference
+def test_pareto_plot_shows_a_bake_beside_its_per_frame_cost(tmp_path):
+    """A run with a one-off bake (bake_ms > 0 in metrics.csv) carries it into pareto.csv's
+    points, and its plot draws a hollow marker at the bake's time, at the run's error, named in
+    the legend with the bake's seconds; runs without a bake draw none."""
+    import matplotlib.pyplot as plt
+
+    from gipipe.sweep import PLOT_METRICS, pareto_figure, pareto_points
+
+    backends = registered_backends(lambda b: "low" in b.presets)
+    code = main(["score", str(STAGES / "wall_foot.usda"), "--backends", ",".join(backends),
+                 "--preset", "low", "--resolution", "16x16", "--spp", "4", "--no-flip",
+                 "--out", str(tmp_path)])
+    assert code == 0
+    rows = read_metrics(tmp_path / "metrics.csv")
+    baked = {r["backend"]: r["bake_ms"] for r in rows if (r.get("bake_ms") or 0) > 0}
+    assert baked, f"no backend of {backends} bakes"
+    points = [p for p in pareto_points(rows) if p["metric"] in PLOT_METRICS and p["aov"] == "ao"]
+    metric = points[0]["metric"]
+    group = [p for p in points if p["metric"] == metric]
+    assert {p["backend"]: p["bake_ms"] for p in group if p["bake_ms"]} == baked
+    fig = pareto_figure("wall_foot", "ao", metric, group, 4)
+    fig.canvas.draw()
+    drawn = [line for line in fig.axes[0].get_lines() if line.get_gid() == "bake"]
+    assert sorted(float(line.get_xdata()[0]) for line in drawn) == sorted(baked.values())
+    labels = fig.axes[0].get_legend_handles_labels()[1]
+    for backend, bake_ms in baked.items():
+        assert f"{backend} low: one-off bake {bake_ms / 1000:.3g} s" in labels
+    assert not _overlapping_texts(fig)
+    plt.close(fig)
 
 
 @needs_reference
