@@ -174,7 +174,7 @@ def pareto_figure(stage: str, aov: str, metric: str, group: list[dict],
     positive = [p for p in group if p["error"] > 0]
     if len(positive) < 2:
         return None
-    fig, ax = plt.subplots(figsize=(8.4, 4.4), dpi=110, layout="constrained")
+    fig, ax = plt.subplots(figsize=(8.4, 4.4), dpi=110, layout="constrained")   # resized below
     backends = sorted({p["backend"] for p in positive}, key=lambda b: (b == REFERENCE, b))
     most_flicker = max((p["flicker"] for p in positive if p.get("flicker") is not None),
                        default=0.0)
@@ -228,9 +228,10 @@ def pareto_figure(stage: str, aov: str, metric: str, group: list[dict],
     ax.set_ylabel(f"{metric} vs {against}")
     ax.set_title(f"{stage}: {aov}")
     ax.grid(True, which="both", alpha=0.3)
-    entries = len(ax.get_legend_handles_labels()[1])
+    columns = max(1, math.ceil(len(ax.get_legend_handles_labels()[1]) / LEGEND_ROWS))
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0,
-              ncols=max(1, math.ceil(entries / LEGEND_ROWS)))
+              ncols=columns)
+    fig.set_size_inches(6.4 + 2.0 * columns, 4.4)   # the axes keep their width beside the key
     return fig
 
 
