@@ -172,7 +172,8 @@ def test_score_writes_tidy_rows_for_every_aov_region_and_metric(scored):
             "flip_ldr_median", "flip_ldr_q3"} <= metrics
     assert {r["region"] for r in rows} == {"all", "surfaces", "edges"}
     assert {"mse_debiased", "mse_stderr"} <= metrics
-    assert all(r["schema"] == 3 for r in rows)
+    assert all(r["schema"] == 4 for r in rows)
+    assert all(r["settings"].startswith("{") for r in rows)   # joined back from settings.json
     radiance = {r["metric"] for r in rows if r["aov"] == "beauty"}
     assert not radiance or "flip_hdr" in radiance
     assert all(r["resolved"] in (True, False) for r in rows if r["backend"] != NOISE_BACKEND)
