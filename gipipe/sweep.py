@@ -135,6 +135,11 @@ PRESET_MARKERS = ("o", "s", "^", "D", "v", "P", "X", "<", ">", "*", "h", "p")
 LEGEND_ROWS = 22   # legend entries per column beside the plot (7 pt text on a 4.4 inch figure)
 
 
+def duration_text(ms: float) -> str:
+    """A duration for a legend: ``0.802 s``, ``15 s``, ``3.48 min``, ``49 min``."""
+    return f"{ms / 1000:.3g} s" if ms < 100_000 else f"{ms / 60_000:.3g} min"
+
+
 def plot_pareto(points: list[dict], folder: Path,
                 reference_spp: dict[str, int] | None = None) -> list[Path]:
     """One log-log plot per (stage, aov, metric in PLOT_METRICS); PNG and SVG. Returns paths.
@@ -202,7 +207,7 @@ def pareto_figure(stage: str, aov: str, metric: str, group: list[dict],
                     ax.plot([p["bake_ms"]], [p["error"]], ls="", marker=marker, ms=6,
                             mfc="none", color=drawn.get_color(), gid="bake",
                             label=f"{backend} {p['preset']}: one-off bake "
-                                  f"{p['bake_ms'] / 1000:.3g} s")
+                                  f"{duration_text(p['bake_ms'])}")
         sized = [p for p in line if p.get("flicker") is not None]
         if sized and most_flicker > 0:
             # A shot: marker area proportional to the run's flicker, the plot's largest
@@ -222,7 +227,8 @@ def pareto_figure(stage: str, aov: str, metric: str, group: list[dict],
     if most_flicker > 0:
         ax.scatter([], [], s=FLICKER_MARKER_AREA, color="grey", alpha=0.35,
                    label=f"area ~ flicker (largest {most_flicker:.3g})")
-    ax.set_xlabel("time per frame [ms]")
+    baked = any(p.get("bake_ms") for p in positive if p["backend"] != REFERENCE)
+    ax.set_xlabel("time per frame [ms]" + ("; hollow markers: the one-off bake" if baked else ""))
     against = f"the mean of 2 references at {reference_spp} spp" if reference_spp else \
         "the reference"
     ax.set_ylabel(f"{metric} vs {against}")

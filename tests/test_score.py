@@ -435,7 +435,7 @@ def test_pareto_plot_shows_a_bake_beside_its_per_frame_cost(tmp_path):
     the legend with the bake's seconds; runs without a bake draw none."""
     import matplotlib.pyplot as plt
 
-    from gipipe.sweep import PLOT_METRICS, pareto_figure, pareto_points
+    from gipipe.sweep import PLOT_METRICS, duration_text, pareto_figure, pareto_points
 
     backends = registered_backends(lambda b: "low" in b.presets)
     code = main(["score", str(STAGES / "wall_foot.usda"), "--backends", ",".join(backends),
@@ -455,7 +455,7 @@ def test_pareto_plot_shows_a_bake_beside_its_per_frame_cost(tmp_path):
     assert sorted(float(line.get_xdata()[0]) for line in drawn) == sorted(baked.values())
     labels = fig.axes[0].get_legend_handles_labels()[1]
     for backend, bake_ms in baked.items():
-        assert f"{backend} low: one-off bake {bake_ms / 1000:.3g} s" in labels
+        assert f"{backend} low: one-off bake {duration_text(bake_ms)}" in labels
     assert not _overlapping_texts(fig)
     plt.close(fig)
 
