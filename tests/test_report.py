@@ -389,7 +389,14 @@ def test_bad_input_is_one_line_exit_2_naming_the_file(report_dir, tmp_path, caps
                                        "flicker\nx,gtao,low,ao,mse,1.0,0.1,true,steady\n")
     assert main(["report", str(broken)]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "pareto.csv:2: time_ms/error/flicker is not a number" in err
+    assert err.count("\n") == 1 and \
+        "pareto.csv:2: time_ms/error/flicker/bake_ms is not a number" in err
+    (broken / "pareto.csv").write_text("stage,backend,preset,aov,metric,time_ms,error,on_front,"
+                                       "flicker,bake_ms\nx,bake,low,ao,mse,1.0,0.1,true,,soon\n")
+    assert main(["report", str(broken)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and \
+        "pareto.csv:2: time_ms/error/flicker/bake_ms is not a number" in err
     (broken / "pareto.csv").unlink()
     exr = output_dir(broken, STAGE.stem, REFERENCE, "default") / "aovs.exr"
     exr.write_bytes(b"not an exr")
