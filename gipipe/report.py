@@ -35,8 +35,10 @@ Ranking (`rank_runs`): lowest debiased MSE first. With ``DIR/rankings.csv`` (the
 comparisons, docs/scoring.md) each place says whether it beats the next one (``<``: decided at
 the file's Sidak-corrected level, with its z) or ties with it (``~``). Without it, the
 ``mse_debiased`` (else ``mse``) rows of ``metrics.csv``, with the ``resolved`` verdict as the
-confidence: an unresolved place is within the reference's noise and is not a ranking. The
-region is ``surfaces`` when the score has it, else ``all``.
+confidence: an unresolved error is one the reference's noise moves by 10 % or more
+(``mse_stderr`` >= 0.1 ``mse_debiased``, docs/scoring.md), so its place is not a ranking. An
+error within its standard error of zero is shown as "≈0 ± se". The region is ``surfaces`` when
+the score has it, else ``all``.
 """
 from __future__ import annotations
 
@@ -184,12 +186,13 @@ def _read_pareto(path: Path) -> list[dict]:
             points = []
             for line, p in enumerate(reader, start=2):
                 try:
-                    flicker = p.get("flicker") or None
+                    flicker, bake_ms = p.get("flicker") or None, p.get("bake_ms") or None
                     points.append({**p, "time_ms": float(p["time_ms"]),
                                    "error": float(p["error"]), "on_front": p["on_front"] == "true",
-                                   "flicker": None if flicker is None else float(flicker)})
+                                   "flicker": None if flicker is None else float(flicker),
+                                   "bake_ms": None if bake_ms is None else float(bake_ms)})
                 except (TypeError, ValueError):
-                    raise GipipeError(f"{path}:{line}: time_ms/error/flicker is not a "
+                    raise GipipeError(f"{path}:{line}: time_ms/error/flicker/bake_ms is not a "
                                       f"number") from None
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise GipipeError(f"{path}: cannot read: {exc}") from None

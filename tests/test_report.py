@@ -389,7 +389,14 @@ def test_bad_input_is_one_line_exit_2_naming_the_file(report_dir, tmp_path, caps
                                        "flicker\nx,gtao,low,ao,mse,1.0,0.1,true,steady\n")
     assert main(["report", str(broken)]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "pareto.csv:2: time_ms/error/flicker is not a number" in err
+    assert err.count("\n") == 1 and \
+        "pareto.csv:2: time_ms/error/flicker/bake_ms is not a number" in err
+    (broken / "pareto.csv").write_text("stage,backend,preset,aov,metric,time_ms,error,on_front,"
+                                       "flicker,bake_ms\nx,bake,low,ao,mse,1.0,0.1,true,,soon\n")
+    assert main(["report", str(broken)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and \
+        "pareto.csv:2: time_ms/error/flicker/bake_ms is not a number" in err
     (broken / "pareto.csv").unlink()
     exr = output_dir(broken, STAGE.stem, REFERENCE, "default") / "aovs.exr"
     exr.write_bytes(b"not an exr")
@@ -572,6 +579,19 @@ def leak_dir(tmp_path_factory):
                  ",".join(backends), "--resolution", "16x12", "--spp", "8", "--no-flip",
                  "--out", str(out)])
     assert code in (0, 1)        # 1: some MSE not resolved at 8 spp
+@pytest.fixture(scope="module")
+def hallway_dir(tmp_path_factory):
+    """The hallway's direct light at 32x24 against two 16-spp references: the shadow-mapped
+    direct light is closer to the truth than the reference's noise can tell, so its debiased
+    MSE is within its standard error of zero (-0.0015 +- 0.0033 for raster, measured)."""
+    from conftest import registered_backends
+
+    out = tmp_path_factory.mktemp("hallway")
+    direct = registered_backends(lambda b: "direct" in b.effects and not b.monte_carlo)
+    assert direct, "no backend draws direct light"
+    code = main(["score", str(ROOT / "stages" / "hallway.usda"), "--backends", ",".join(direct),
+                 "--resolution", RES, "--spp", SPP, "--no-flip", "--out", str(out)])
+    assert code == 0
     assert main(["report", str(out)]) == 0
     return out
 
@@ -602,5 +622,36 @@ def test_the_indirect_ranking_shows_each_runs_leak(browser, leak_dir):
             "table.ranking[data-stage='two_rooms'][data-aov='ao'] thead th")).map(h => h.textContent)""")
         assert ao_heads and "leak_rel (dark)" not in ao_heads
         assert not [m for m in page.messages if m.startswith(("error", "pageerror"))]
+def test_legend_states_todays_rule_and_an_error_within_its_stderr_reads_as_zero(browser,
+                                                                                 hallway_dir):
+    """The summary explains "unresolved" by metrics.csv's rule (the reference's noise moves the
+    error by 10 % or more), not by a retired one; every ranking cell whose debiased MSE is
+    within its standard error of zero reads "≈0 ± se" (its value still the sort key), every
+    other one its value."""
+    rows = read_metrics(hallway_dir / "metrics.csv")
+    page = Page(browser, hallway_dir)
+    try:
+        legend = page.js("document.querySelector('#summary p.dim').textContent")
+        assert "10 % or more" in legend and "10x" not in legend and "noise floor" not in legend
+        stage = "hallway"
+        page.page.locator(f"section.stage[data-stage='{stage}']").scroll_into_view_if_needed()
+        page.page.wait_for_selector(f"table.ranking[data-stage='{stage}']")
+        cells = page.js("""stage => Array.from(document.querySelectorAll(
+            `table.ranking[data-stage='${stage}'] tbody tr`)).map(r => [
+              r.closest('table').dataset.aov, r.dataset.run, r.cells[3].textContent,
+              Number(r.cells[3].dataset.sort)])""", stage)
+        value = {(r["aov"], f"{r['backend']}/{r['preset']}", r["metric"]): r["value"]
+                 for r in rows if r["region"] == "surfaces" and not r.get("frame")}
+        zeros = 0
+        for aov, run, text, sort_key in cells:
+            mse, se = value[aov, run, "mse_debiased"], value[aov, run, "mse_stderr"]
+            assert sort_key == pytest.approx(mse, rel=1e-12, abs=1e-300)
+            if se > 0 and abs(mse) <= se:
+                zeros += 1
+                assert text.startswith("\u22480 \u00b1 "), (aov, run, text)
+                assert float(text.split("\u00b1 ")[1]) == pytest.approx(se, rel=1e-3)
+            else:
+                assert "\u2248" not in text and float(text) == pytest.approx(mse, rel=1e-3)
+        assert zeros, "no error within its standard error of zero: the case this test needs"
     finally:
         page.close()

@@ -172,7 +172,8 @@ def test_score_writes_tidy_rows_for_every_aov_region_and_metric(scored):
             "flip_ldr_median", "flip_ldr_q3"} <= metrics
     assert {r["region"] for r in rows} == {"all", "surfaces", "edges"}
     assert {"mse_debiased", "mse_stderr"} <= metrics
-    assert all(r["schema"] == 3 for r in rows)
+    assert all(r["schema"] == 4 for r in rows)
+    assert all(r["settings"].startswith("{") for r in rows)   # joined back from settings.json
     radiance = {r["metric"] for r in rows if r["aov"] == "beauty"}
     assert not radiance or "flip_hdr" in radiance
     assert all(r["resolved"] in (True, False) for r in rows if r["backend"] != NOISE_BACKEND)
@@ -369,7 +370,7 @@ def test_sweep_runs_every_preset_and_the_reference_ladder(swept):
     with open(out / "pareto.csv") as handle:
         points = list(csv.DictReader(handle))
     assert points and set(points[0]) == {"stage", "backend", "preset", "aov", "metric",
-                                         "time_ms", "error", "on_front", "flicker"}
+                                         "time_ms", "error", "on_front", "flicker", "bake_ms"}
     assert {p["flicker"] for p in points} == {""}      # single frames have no flicker
     presets = {p["preset"] for p in points if p["backend"] == backend}
     assert presets == set(get_backend(backend).presets)
@@ -384,6 +385,81 @@ def test_sweep_runs_every_preset_and_the_reference_ladder(swept):
         assert (p["on_front"] == "true") == (not dominated)
     for suffix in (".png", ".svg"):
         assert (out / "plots" / f"wall_foot_ao_relmse{suffix}").stat().st_size > 1000
+
+
+def _overlapping_texts(fig) -> list[tuple[str, str]]:
+    """Pairs of visible, non-empty texts of ``fig`` whose drawn boxes intersect."""
+    from matplotlib.text import Text
+
+    renderer = fig.canvas.get_renderer()
+    texts = [t for t in fig.findobj(Text) if t.get_visible() and t.get_text().strip()]
+    boxes = [(t.get_text(), t.get_window_extent(renderer)) for t in texts]
+    return [(a, b) for i, (a, box_a) in enumerate(boxes) for b, box_b in boxes[i + 1:]
+            if box_a.overlaps(box_b)]
+
+
+@needs_reference
+def test_sweep_plot_names_every_point_without_overlap_and_states_the_reference_spp(swept):
+    """Every preset is named (in the legend, not beside its point), no two texts of the plot
+    overlap, also when every preset lands on one spot (presets that resolve to equal settings
+    do), and the error axis says which reference: two at the sweep's 16 spp."""
+    import matplotlib.pyplot as plt
+
+    from gipipe.report import _read_pareto
+    from gipipe.sweep import PLOT_METRICS, pareto_figure
+
+    out, backend = swept
+    points = [p for p in _read_pareto(out / "pareto.csv") if p["metric"] in PLOT_METRICS]
+    groups = {}
+    for p in points:
+        groups.setdefault((p["stage"], p["aov"], p["metric"]), []).append(p)
+    assert groups
+    for (stage, aov, metric), group in groups.items():
+        ours = [p for p in group if p["backend"] == backend]
+        one_spot = [dict(p, time_ms=ours[0]["time_ms"], error=ours[0]["error"])
+                    if p["backend"] == backend else p for p in group]
+        for drawn in (group, one_spot):
+            fig = pareto_figure(stage, aov, metric, drawn, 16)
+            fig.canvas.draw()
+            labels = fig.axes[0].get_legend_handles_labels()[1]
+            assert {f"{backend} {p['preset']}" for p in ours} <= set(labels)
+            assert "reference, measured at 1, 4, 16 spp" in labels
+            assert fig.axes[0].get_ylabel() == f"{metric} vs the mean of 2 references at 16 spp"
+            assert not _overlapping_texts(fig)
+            plt.close(fig)
+    assert "converged" not in (out / "plots" / "wall_foot_ao_relmse.svg").read_text()
+
+
+@needs_reference
+def test_pareto_plot_shows_a_bake_beside_its_per_frame_cost(tmp_path):
+    """A run with a one-off bake (bake_ms > 0 in metrics.csv) carries it into pareto.csv's
+    points, and its plot draws a hollow marker at the bake's time, at the run's error, named in
+    the legend with the bake's seconds; runs without a bake draw none."""
+    import matplotlib.pyplot as plt
+
+    from gipipe.sweep import PLOT_METRICS, duration_text, pareto_figure, pareto_points
+
+    backends = registered_backends(lambda b: "low" in b.presets)
+    code = main(["score", str(STAGES / "wall_foot.usda"), "--backends", ",".join(backends),
+                 "--preset", "low", "--resolution", "16x16", "--spp", "4", "--no-flip",
+                 "--out", str(tmp_path)])
+    assert code == 0
+    rows = read_metrics(tmp_path / "metrics.csv")
+    baked = {r["backend"]: r["bake_ms"] for r in rows if (r.get("bake_ms") or 0) > 0}
+    assert baked, f"no backend of {backends} bakes"
+    points = [p for p in pareto_points(rows) if p["metric"] in PLOT_METRICS and p["aov"] == "ao"]
+    metric = points[0]["metric"]
+    group = [p for p in points if p["metric"] == metric]
+    assert {p["backend"]: p["bake_ms"] for p in group if p["bake_ms"]} == baked
+    fig = pareto_figure("wall_foot", "ao", metric, group, 4)
+    fig.canvas.draw()
+    drawn = [line for line in fig.axes[0].get_lines() if line.get_gid() == "bake"]
+    assert sorted(float(line.get_xdata()[0]) for line in drawn) == sorted(baked.values())
+    labels = fig.axes[0].get_legend_handles_labels()[1]
+    for backend, bake_ms in baked.items():
+        assert f"{backend} low: one-off bake {duration_text(bake_ms)}" in labels
+    assert not _overlapping_texts(fig)
+    plt.close(fig)
 
 
 @needs_reference
