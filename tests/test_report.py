@@ -579,19 +579,6 @@ def leak_dir(tmp_path_factory):
                  ",".join(backends), "--resolution", "16x12", "--spp", "8", "--no-flip",
                  "--out", str(out)])
     assert code in (0, 1)        # 1: some MSE not resolved at 8 spp
-@pytest.fixture(scope="module")
-def hallway_dir(tmp_path_factory):
-    """The hallway's direct light at 32x24 against two 16-spp references: the shadow-mapped
-    direct light is closer to the truth than the reference's noise can tell, so its debiased
-    MSE is within its standard error of zero (-0.0015 +- 0.0033 for raster, measured)."""
-    from conftest import registered_backends
-
-    out = tmp_path_factory.mktemp("hallway")
-    direct = registered_backends(lambda b: "direct" in b.effects and not b.monte_carlo)
-    assert direct, "no backend draws direct light"
-    code = main(["score", str(ROOT / "stages" / "hallway.usda"), "--backends", ",".join(direct),
-                 "--resolution", RES, "--spp", SPP, "--no-flip", "--out", str(out)])
-    assert code == 0
     assert main(["report", str(out)]) == 0
     return out
 
@@ -622,6 +609,29 @@ def test_the_indirect_ranking_shows_each_runs_leak(browser, leak_dir):
             "table.ranking[data-stage='two_rooms'][data-aov='ao'] thead th")).map(h => h.textContent)""")
         assert ao_heads and "leak_rel (dark)" not in ao_heads
         assert not [m for m in page.messages if m.startswith(("error", "pageerror"))]
+    finally:
+        page.close()
+
+
+@pytest.fixture(scope="module")
+def hallway_dir(tmp_path_factory):
+    """The hallway's direct light at 32x24 against two 16-spp references: the shadow-mapped
+    direct light is closer to the truth than the reference's noise can tell, so its debiased
+    MSE is within its standard error of zero (-0.0015 +- 0.0033 for raster, measured)."""
+    from conftest import registered_backends
+
+    out = tmp_path_factory.mktemp("hallway")
+    direct = registered_backends(lambda b: "direct" in b.effects and not b.monte_carlo)
+    assert direct, "no backend draws direct light"
+    code = main(["score", str(ROOT / "stages" / "hallway.usda"), "--backends", ",".join(direct),
+                 "--resolution", RES, "--spp", SPP, "--no-flip", "--out", str(out)])
+    assert code == 0
+    assert main(["report", str(out)]) == 0
+    return out
+
+
+@needs_browser
+@needs_reference
 def test_legend_states_todays_rule_and_an_error_within_its_stderr_reads_as_zero(browser,
                                                                                  hallway_dir):
     """The summary explains "unresolved" by metrics.csv's rule (the reference's noise moves the
