@@ -85,7 +85,7 @@ def test_a_missing_or_broken_settings_table_is_one_line(tmp_path, capsys, table)
     with pytest.raises(MetricsFileError, match="settings"):
         read_metrics(run)
     capsys.readouterr()
-    assert main(["gate", str(run), "--baseline", str(run)]) == 2
+    assert main(["report", str(tmp_path)]) == 2     # a reader of the folder's metrics.csv
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "Traceback" not in err and "settings" in err
 
@@ -136,5 +136,9 @@ def test_docs_document_every_column_that_is_written(tmp_path):
     backend = next(n for n in sorted(available_backends()) if n != REFERENCE)
     scene = load_stage(ROOT / "stages" / "lone_plane.usda", resolution=(8, 8))
     folder = write_result(render_scene(scene, backend), tmp_path, "lone_plane")
-    assert sorted(_documented("### `timings.json`")) == \
-        sorted(json.loads((folder / "timings.json").read_text()))
+    # Keys only some backends write (raster's shadow maps, a resident precomputation) are
+    # documented too; every other key is written by every render.
+    optional = {"shadow_maps", "memory_bytes"}
+    written = set(json.loads((folder / "timings.json").read_text()))
+    assert set(_documented("### `timings.json`")) - optional == written - optional
+    assert optional <= set(_documented("### `timings.json`"))
