@@ -178,10 +178,8 @@ def _render_result(backend: str, path):
         impl.check_available()
     except BackendUnavailable as exc:
         pytest.skip(str(exc))
-    preset, overrides = FAST.get(backend, ("low", {}))
     scene = load_stage(path)
-    return impl.render(scene, impl.settings_for(preset, scene, **overrides),
-                       PLAN.restricted(impl.effects))
+    return impl.render(scene, fast_settings(backend, scene), PLAN.restricted(impl.effects))
 
 
 @pytest.mark.parametrize("backend", _radiance_backends())

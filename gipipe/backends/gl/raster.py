@@ -625,8 +625,8 @@ _caster_digests: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 def caster_digest(scene) -> str:
     """A digest of everything a shadow map reads of the scene: every corner's world position
-    (float64), the uvs and draws (mesh, light shape, range) and each cut-out draw's mask and
-    wrap modes. Computed once per loaded scene."""
+    (float64), the uvs and draws (mesh, light shape, range) and each cut-out or partially
+    transparent draw's opacity (texture, wrap modes, constant). Computed once per loaded scene."""
     found = _caster_digests.get(scene)
     if found is not None:
         return found
@@ -635,9 +635,9 @@ def caster_digest(scene) -> str:
     h.update(geometry.uv.read())
     for draw in geometry.draws:
         h.update(repr((draw.first, draw.count, draw.mesh, draw.light)).encode())
-        if draw.cutout is not None:
-            mask, wrap = draw.cutout
-            h.update(repr(("cutout", tuple(wrap))).encode())
+        if draw.cutout is not None:   # (opacity texture or None, wrap, constant opacity)
+            mask, wrap, opacity = draw.cutout
+            h.update(repr(("cutout", tuple(wrap), float(opacity))).encode())
             if mask is not None:
                 h.update(mask.read())
     _caster_digests[scene] = digest = h.hexdigest()
