@@ -225,6 +225,13 @@ def _trace_pass(mi_scene, sensor, integrator, w: int, h: int, spp: int, seed: in
     sampler.seed(dr.opaque(mi.UInt32, seed), n)
     index = dr.arange(mi.UInt32, n)
     pixel = index // dr.opaque(mi.UInt32, spp)
+    return _trace_samples(mi_scene, sensor, integrator, w, h, pixel, sampler, at_centre)
+
+
+def _trace_samples(mi_scene, sensor, integrator, w: int, h: int, pixel, sampler,
+                   at_centre: bool) -> dict:
+    """Trace one sample per lane of ``pixel`` (mi.UInt32 pixel indices, row-major) drawing from
+    ``sampler``; returns {aov: (sum, sum_sq)} per pixel as (h, w[, 3]) float64 arrays."""
     x = pixel % dr.opaque(mi.UInt32, w)
     y = pixel // dr.opaque(mi.UInt32, w)
     # The pixel offset is drawn in both modes, so the integrator sees the same random numbers
@@ -253,3 +260,81 @@ def _trace_pass(mi_scene, sensor, integrator, w: int, h: int, spp: int, seed: in
         b = np.stack([np.asarray(c, np.float64) for c in s2], axis=-1).reshape(h, w, -1)
         out[name] = (a[..., 0], b[..., 0]) if a.shape[-1] == 1 else (a, b)
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# Per-pixel sample counts: each sample's random numbers from (seed, pixel, sample index) alone
+# --------------------------------------------------------------------------------------------
+
+class SampleStreamSampler:
+    """The sampler of `render_pixel_moments`: each lane draws from its own PCG32 stream, seeded
+    by `sample_streams` from (seed, pixel, sample index). Duck-types the two calls the gipipe
+    integrators and the camera make (``next_1d``, ``next_2d``); a Dr.Jit PyTree
+    (``DRJIT_STRUCT``), so symbolic loops carry its state."""
+
+    DRJIT_STRUCT = {"rng": mi.PCG32}
+
+    def __init__(self, rng=None):
+        self.rng = rng if rng is not None else mi.PCG32()
+
+    def next_1d(self, active=True):
+        return self.rng.next_float32(active)
+
+    def next_2d(self, active=True):
+        return mi.Point2f(self.rng.next_float32(active), self.rng.next_float32(active))
+
+
+def sample_streams(seed: int, pixel, sample) -> SampleStreamSampler:
+    """A `SampleStreamSampler` whose lane i draws the stream of sample ``sample[i]`` of pixel
+    ``pixel[i]`` (mi.UInt32 each) under ``seed``. Two TEA encryptions: (pixel, sample) -> 64
+    bits, xor the seed's 64-bit hash, encrypt again. For one seed the map is a bijection (no two
+    samples share a stream); across seeds a shared stream needs a 64-bit coincidence."""
+    k0, k1 = _mix_seed(seed, 0x51A7), _mix_seed(seed, 0x51A8)
+    u0, u1 = mi.sample_tea_32(pixel, sample)
+    v0, v1 = mi.sample_tea_32(u0 ^ mi.UInt32(k0), u1 ^ mi.UInt32(k1))
+    rng = mi.PCG32()
+    rng.seed(mi.UInt64(v0), mi.UInt64(v1))
+    return SampleStreamSampler(rng)
+
+
+def render_pixel_moments(mi_scene, sensor, integrator, counts: np.ndarray, first: np.ndarray,
+                         seed: int, max_wavefront: int = 1 << 23,
+                         pixel_sampling: str = "box") -> dict:
+    """Trace ``counts[y, x]`` samples in each pixel, sample indices ``first[y, x]`` ..
+    ``first + counts - 1``; returns {aov: (sum, sum_sq)} as `render_moments` does.
+
+    counts, first: (h, w) non-negative integers. Each sample's random numbers depend on the
+    seed, its pixel and its index only (`sample_streams`), never on which other samples are
+    traced with it, how they are split into passes of at most ``max_wavefront`` samples, or the
+    vector width: a frame rendered in one call or in batches that continue each pixel's indices
+    sums the same samples (to the float32 rounding of the per-pass sums).
+    """
+    film = sensor.film()
+    w, h = (int(v) for v in film.size())
+    counts, first = np.asarray(counts), np.asarray(first)
+    if counts.shape != (h, w) or first.shape != (h, w) or (counts < 0).any() or \
+            (first < 0).any():
+        raise ValueError(f"render_pixel_moments: counts and first must be ({h}, {w}) arrays "
+                         f"of non-negative integers (got {counts.shape}, {first.shape})")
+    counts, first = counts.astype(np.int64).reshape(-1), first.astype(np.int64).reshape(-1)
+    pixels = np.repeat(np.arange(w * h, dtype=np.int64), counts)
+    starts = np.cumsum(counts) - counts           # lane of each pixel's first sample
+    samples = first[pixels] + (np.arange(pixels.size, dtype=np.int64) - starts[pixels])
+    sums: dict[str, list[np.ndarray]] = {}
+    for begin in range(0, pixels.size, max(1, int(max_wavefront))):
+        end = min(pixels.size, begin + max(1, int(max_wavefront)))
+        pixel = mi.UInt32(pixels[begin:end].astype(np.uint32))
+        sampler = sample_streams(seed, pixel, mi.UInt32(samples[begin:end].astype(np.uint32)))
+        parts = _trace_samples(mi_scene, sensor, integrator, w, h, pixel, sampler,
+                               pixel_sampling == "centre")
+        for name, (s1, s2) in parts.items():
+            if name in sums:
+                sums[name][0] += s1
+                sums[name][1] += s2
+            else:
+                sums[name] = [s1, s2]
+    if not sums:   # nothing traced: zero sums of the integrator's AOVs
+        zero = {"ao": ((h, w), 1)} if isinstance(integrator, AOIntegrator) else \
+            {name: ((h, w, 3), 3) for name in PATH_AOVS}
+        return {name: (np.zeros(shape), np.zeros(shape)) for name, (shape, _) in zero.items()}
+    return {k: (v[0], v[1]) for k, v in sums.items()}

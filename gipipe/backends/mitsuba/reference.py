@@ -18,6 +18,16 @@ Noise: ``spp`` samples per pixel, or with ``target_error > 0`` batches of ``spp`
 the mean relative standard error is at most ``target_error`` or ``time_budget_s`` runs out
 (``metadata["stop_reason"]`` says which). Mean relative standard error of an AOV =
 mean over pixels and channels of sqrt(variance) / mean over pixels and channels of |value|.
+
+Per-pixel sample counts: `ReferenceBackend.render_samples` traces a given number of samples in
+each pixel (per integrator: ``counts["ao"]``, ``counts["path"]``), continuing each pixel's
+sample indices from ``first``, and returns their sums (`PixelMoments`: per pixel the mean and
+the variance of the mean, as a whole-frame render gives). A sample's random numbers depend on
+the seed, its pixel and its index only (`integrators.sample_streams`), so batches of any shape
+add up to the same samples as one call; `gipipe score --until-resolved` spends its samples
+where the ranking's open questions are this way (docs/scoring.md). A whole-frame render at a
+fixed ``spp`` keeps its own random-number stream (the one `render_moments` has always drawn),
+so its images do not change.
 """
 from __future__ import annotations
 
@@ -25,7 +35,7 @@ import importlib
 import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np
@@ -118,6 +128,17 @@ class ReferenceBackend(Backend):
         if variant not in mi.variants():
             raise BackendUnavailable(f"reference: Mitsuba variant {variant} is not available "
                                      f"here (available: {', '.join(mi.variants())})")
+
+    def render_samples(self, scene, settings: ReferenceSettings, counts: dict,
+                       first: dict | None = None) -> "PixelMoments":
+        """Trace ``counts[integrator]`` ((h, w) integers) samples per pixel, sample indices
+        from ``first[integrator]`` on (default 0), for the integrators the stage's plan runs
+        (`integrator_of`: ``ao``, ``path``; one left out of ``counts`` traces nothing). No
+        cache: the sums are the caller's to keep (`PixelMoments`)."""
+        self.check_available(settings.variant)
+        plan = scene.effects.restricted(self.effects)
+        return render_pixel_samples(scene, settings, plan, self.ao_radius(scene, settings),
+                                    counts, first or {})
 
     def _render(self, scene, settings: ReferenceSettings, plan, *,
                 ao_radius: float) -> RenderResult:
@@ -296,15 +317,7 @@ def render_reference(scene, settings: ReferenceSettings, plan, ao_radius: float)
                 f"ran gipipe_ao ({AO_DEFINITION}; radius {radius:g} world units from {why}) "
                 f"because ao is in the plan ({plan.reasons.get('ao', plan.source)}); {stop}")
         if radiance:
-            if "indirect" in aovs:
-                max_depth = settings.bounces + 2
-                depth_why = f"max depth {max_depth} = {settings.bounces} bounces + 2"
-            elif "direct" in aovs:
-                max_depth, depth_why = 2, "max depth 2: direct lighting only"
-            else:
-                max_depth, depth_why = 1, "max depth 1: emission only"
-            integrator = mi.load_dict({"type": "gipipe_path", "max_depth": max_depth,
-                                       "rr_depth": settings.rr_depth})
+            integrator, depth_why = _path_integrator(settings, aovs)
             acc, stop, seconds = _render_until_done("path", translated.mi_scene, translated.sensor,
                                                     integrator, radiance, settings, deadline,
                                                     progress, integrators_mod)
@@ -339,6 +352,132 @@ def render_reference(scene, settings: ReferenceSettings, plan, ao_radius: float)
     if frame is not None:
         result.metadata["frame"] = {"centre": frame.centre.tolist(), "scale": frame.scale}
     return result
+
+
+def _path_integrator(settings: ReferenceSettings, aovs):
+    """(gipipe_path for the plan's AOVs, why its max depth)."""
+    import mitsuba as mi
+
+    if "indirect" in aovs:
+        max_depth = settings.bounces + 2
+        depth_why = f"max depth {max_depth} = {settings.bounces} bounces + 2"
+    elif "direct" in aovs:
+        max_depth, depth_why = 2, "max depth 2: direct lighting only"
+    else:
+        max_depth, depth_why = 1, "max depth 1: emission only"
+    return mi.load_dict({"type": "gipipe_path", "max_depth": max_depth,
+                         "rr_depth": settings.rr_depth}), depth_why
+
+
+def integrator_of(aov: str) -> str:
+    """The integrator that renders ``aov``: ``ao`` (gipipe_ao) or ``path`` (gipipe_path)."""
+    return "ao" if aov == "ao" else "path"
+
+
+@dataclass
+class PixelMoments:
+    """Per-pixel sample counts and sums of one or more batches of `render_pixel_samples`.
+
+    counts: integrator (`integrator_of`) -> (h, w) int64 samples per pixel;
+    sums: AOV -> (sum, sum of squares) of the sample values, (h, w) or (h, w, 3) float64;
+    seconds: render wall time of the batches."""
+
+    counts: dict[str, np.ndarray]
+    sums: dict[str, tuple[np.ndarray, np.ndarray]]
+    seconds: float = 0.0
+    log: list[str] = field(default_factory=list)
+
+    def merged(self, other: "PixelMoments") -> "PixelMoments":
+        """The samples of both (independent batches: counts and sums add)."""
+        counts = {k: self.counts.get(k, 0) + other.counts.get(k, 0)
+                  for k in {*self.counts, *other.counts}}
+        sums = dict(self.sums)
+        for name, (s1, s2) in other.sums.items():
+            sums[name] = (sums[name][0] + s1, sums[name][1] + s2) if name in sums else (s1, s2)
+        return PixelMoments(counts, sums, self.seconds + other.seconds, self.log + other.log)
+
+    def estimate(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """(mean, variance of the mean) per pixel of AOV ``name``, as `_Accumulator.estimate`
+        but with each pixel's own count; both 0 where a pixel has no sample, the variance 0
+        where it has one."""
+        s1, s2 = self.sums[name]
+        n = self.counts[integrator_of(name)].astype(np.float64)
+        if s1.ndim == 3:
+            n = n[..., None]
+        mean = s1 / np.maximum(n, 1.0)
+        sample_var = np.maximum(s2 - s1 * mean, 0.0) / np.maximum(n - 1.0, 1.0)
+        return mean, sample_var / np.maximum(n, 1.0)
+
+    def result(self, settings: ReferenceSettings) -> RenderResult:
+        """The estimate as a reference render (AOVs with ``<aov>_var``, non-finite values set to
+        0 and counted as `render_reference` does); ``metadata["samples"]``: total samples per
+        integrator, ``metadata["spp"]``: mean samples per pixel per AOV."""
+        result = RenderResult("reference", "default", settings)
+        for name in self.sums:
+            mean, var = self.estimate(name)
+            _add(result, name, mean, var)
+        result.timings_ms["samples"] = 1e3 * self.seconds
+        result.metadata["samples"] = {k: int(v.sum()) for k, v in self.counts.items()}
+        result.metadata["spp"] = {name: float(self.counts[integrator_of(name)].mean())
+                                  for name in self.sums}
+        result.log.extend(self.log)
+        return result
+
+    def save(self, path) -> None:
+        """One ``.npz`` (float64 sums: merging batches read back loses nothing)."""
+        from gipipe.io.atomic import atomic_path
+
+        arrays = {f"counts/{k}": v for k, v in self.counts.items()}
+        for name, (s1, s2) in self.sums.items():
+            arrays[f"sum/{name}"], arrays[f"sum_sq/{name}"] = s1, s2
+        with atomic_path(path) as tmp, open(tmp, "wb") as handle:
+            np.savez_compressed(handle, seconds=np.float64(self.seconds), **arrays)
+
+    @classmethod
+    def load(cls, path) -> "PixelMoments":
+        with np.load(path) as data:
+            counts = {k.split("/", 1)[1]: data[k] for k in data.files if k.startswith("counts/")}
+            sums = {k.split("/", 1)[1]: (data[k], data["sum_sq/" + k.split("/", 1)[1]])
+                    for k in data.files if k.startswith("sum/")}
+            return cls(counts, sums, float(data["seconds"]))
+
+
+def render_pixel_samples(scene, settings: ReferenceSettings, plan, ao_radius: float,
+                         counts: dict, first: dict) -> PixelMoments:
+    """`ReferenceBackend.render_samples` (no cache): one translation, then each integrator the
+    plan runs over its own per-pixel counts."""
+    from gipipe.backends.mitsuba.translate import build_mitsuba_scene
+
+    integrators_mod = load_integrators(settings.variant)
+    import mitsuba as mi
+
+    started = time.perf_counter()
+    aovs = plan.aovs
+    wanted = {integrator_of(a) for a in aovs} & set(counts)
+    found = PixelMoments({}, {})
+    if not wanted:
+        return found
+    translated = build_mitsuba_scene(scene, with_emitters=True, materials=settings.materials,
+                                     variant=settings.variant)
+    found.log.extend(f"translation: {w}" for w in translated.warnings)
+    w, h = (int(v) for v in translated.sensor.film().size())
+    for name in sorted(wanted):
+        if name == "ao":
+            integrator = mi.load_dict({"type": "gipipe_ao",
+                                       "radius": translated.length_to_mitsuba(ao_radius)})
+        else:
+            integrator, why = _path_integrator(settings, aovs)
+        n = np.asarray(counts[name], np.int64)
+        start = np.asarray(first.get(name, np.zeros((h, w), np.int64)), np.int64)
+        sums = integrators_mod.render_pixel_moments(
+            translated.mi_scene, translated.sensor, integrator, n, start, settings.seed,
+            settings.max_wavefront, settings.pixel_sampling)
+        found.counts[name] = n
+        found.sums.update((k, v) for k, v in sums.items() if k in aovs)
+        found.log.append(f"gipipe_{name}: {int(n.sum())} samples over {int((n > 0).sum())} "
+                         f"pixels (per-pixel counts, seed {settings.seed})")
+    found.seconds = time.perf_counter() - started
+    return found
 
 
 def _add(result: RenderResult, name: str, mean: np.ndarray, variance: np.ndarray):
