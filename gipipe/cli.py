@@ -282,19 +282,34 @@ SkipUnavailableOpt = typer.Option(
 TimeBudgetOpt = typer.Option(
     None, "--time-budget", metavar="S",
     help="With --until-resolved: reference render seconds per stage (default 600).")
+AllocationOpt = typer.Option(
+    None, "--allocation", metavar="adaptive|whole-frame",
+    help="With --until-resolved: where each round's reference samples go: adaptive (default: "
+         "over pixels by where the open pairs differ and the reference is noisy, after a "
+         "whole-frame pilot) or whole-frame (every pixel the same spp).")
 
 
-def _check_until(until: bool, time_budget, backends) -> None:
-    """Bad --until-resolved / --time-budget input: one line, exit 2."""
+def _check_until(until: bool, time_budget, backends, allocation=None) -> str:
+    """Bad --until-resolved / --time-budget / --allocation input: one line, exit 2. Returns
+    the allocation (default adaptive)."""
     import math
 
+    from gipipe.score import ALLOCATIONS
+
+    if allocation is not None:
+        if not until:
+            raise GipipeError("--allocation: only with --until-resolved")
+        if allocation not in ALLOCATIONS:
+            raise GipipeError(f"--allocation {allocation!r}: expected "
+                              f"{' or '.join(ALLOCATIONS)}")
+    allocation = allocation or ALLOCATIONS[0]
     if time_budget is not None:
         if not until:
             raise GipipeError("--time-budget: only with --until-resolved")
         if not (math.isfinite(time_budget) and time_budget > 0):
             raise GipipeError(f"--time-budget {time_budget:g}: must be a number of seconds > 0")
     if not until:
-        return
+        return allocation
     if backends is not None:
         from gipipe.backends.registry import available_backends
 
@@ -307,6 +322,7 @@ def _check_until(until: bool, time_budget, backends) -> None:
         if unknown:
             raise GipipeError(f"--backends: unknown backend {unknown[0]!r}; available: "
                               f"{', '.join(sorted(known))}")
+    return allocation
 
 
 @app.command()
@@ -330,6 +346,7 @@ def score(stages: list[Path] = typer.Argument(..., help="USD stages or folders o
                                           "scored again replaces its own), so batches at "
                                           "different resolutions share one folder and report."),
           until: bool = UntilOpt, time_budget: Optional[float] = TimeBudgetOpt,
+          allocation: Optional[str] = AllocationOpt,
           skip_unavailable: bool = SkipUnavailableOpt):
     """Score backends against the reference: OUT/metrics.csv, error EXRs and heat maps.
 
@@ -344,7 +361,7 @@ def score(stages: list[Path] = typer.Argument(..., help="USD stages or folders o
     if is_preset_file(preset):
         backends, presets, preset_files = score_presets([preset], backends)
         preset = None
-    _check_until(until, time_budget, backends)
+    allocation = _check_until(until, time_budget, backends, allocation)
     if frames is not None:
         from gipipe.shot import parse_frames
 
@@ -355,7 +372,8 @@ def score(stages: list[Path] = typer.Argument(..., help="USD stages or folders o
                            scheduler=scheduler, flip=flip, seed=seed,
                            reference_materials=_reference_materials(reference_materials),
                            until_resolved=until, time_budget_s=time_budget, frames=frames,
-                           merge=merge, skip_unavailable=skip_unavailable)
+                           merge=merge, skip_unavailable=skip_unavailable,
+                           allocation=allocation)
     summary = run_score(stages, options)
     print_summary(summary)
     raise typer.Exit(summary.exit_code)
@@ -376,6 +394,7 @@ def sweep(stages: list[Path] = typer.Argument(..., help="USD stages or folders o
               help="Also sweep this preset file (docs/tuning.md) with its backend's built-in "
                    "presets; repeatable."),
           until: bool = UntilOpt, time_budget: Optional[float] = TimeBudgetOpt,
+          allocation: Optional[str] = AllocationOpt,
           skip_unavailable: bool = SkipUnavailableOpt):
     """Accuracy vs time: every preset, the reference at 1, 4, 16... spp; pareto.csv + plots."""
     from gipipe.presets import is_preset_file, score_presets
@@ -385,7 +404,7 @@ def sweep(stages: list[Path] = typer.Argument(..., help="USD stages or folders o
     if spp is not None and spp < 1:
         raise GipipeError(f"--spp {spp}: must be >= 1")
     backends, files = _backend_list(backends_), None
-    _check_until(until, time_budget, backends)
+    allocation = _check_until(until, time_budget, backends, allocation)
     if preset_files:
         named = [str(f) for f in preset_files if not is_preset_file(str(f))]
         if named:
@@ -401,7 +420,8 @@ def sweep(stages: list[Path] = typer.Argument(..., help="USD stages or folders o
                            scheduler=scheduler, flip=flip,
                            reference_materials=_reference_materials(reference_materials),
                            until_resolved=until, time_budget_s=time_budget,
-                           frames=frames, skip_unavailable=skip_unavailable)
+                           frames=frames, skip_unavailable=skip_unavailable,
+                           allocation=allocation)
     result = run_sweep(stages, options)
     print_summary(result.score)
     if result.pareto_csv is not None:

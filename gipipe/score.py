@@ -89,6 +89,10 @@ UNTIL_START_SPP = 16            # --until-resolved: the first round's spp per re
 UNTIL_TIME_BUDGET_S = 600.0     # --until-resolved: default reference time per stage, seconds
 # --until-resolved adds samples with new seeds; round k of a chain uses seed + k * this offset.
 BATCH_SEED_OFFSET = 2_000_003
+# --until-resolved: where a round's samples go. "adaptive": after the whole-frame pilot, each
+# batch's samples over pixels by the Neyman weights of the open questions (`gipipe.allocation`);
+# "whole-frame": every pixel the same spp.
+ALLOCATIONS = ("adaptive", "whole-frame")
 # The GL backends sample each pixel at its centre; a reference that box-filters the pixel
 # differs from them at every edge by its coverage fraction, which is filter mismatch, not GI
 # (on the 32x32 Cornell box most of the beauty MSE). So the score's references sample the pixel
@@ -254,6 +258,7 @@ class ScoreOptions:
     overrides: dict[str, dict] | None = None  # backend -> settings fields over its preset (API)
     until_resolved: bool = False  # double the reference's spp until every pair is decided
     time_budget_s: float | None = None   # --until-resolved: reference seconds per stage
+    allocation: str = "adaptive"  # --until-resolved: "adaptive" or "whole-frame" (ALLOCATIONS)
     frames: str | None = None     # --frames START:END[:STEP] or stage (None: one frame)
     merge: bool = False           # --merge: keep DIR's rows of stages this batch does not score
     # --skip-unavailable: leave out (and list) what `check_requests` refuses instead of exit 2
@@ -466,6 +471,9 @@ class StageJobs:
         # Reference render seconds: wall time in this process; with --until-resolved the
         # recorded render time of the batches the current round's references are made of.
         self.reference_seconds = 0.0
+        # --until-resolved, adaptive: batch index -> {integrator: (h, w) samples per pixel}
+        self.allocations: dict[int, dict[str, np.ndarray]] = {}
+        self.adaptive_round: dict = {}   # what this round's adaptive estimate is made of
 
     # -- helpers ------------------------------------------------------------------------------
     @property
@@ -555,6 +563,8 @@ class StageJobs:
         is built from recorded sample batches (`_accumulated`)."""
         if self.options.until_resolved and hasattr(settings, "seed") and \
                 self._batch_index(settings.spp) is not None:
+            if self.adaptive and self._batch_index(settings.spp) > 0:
+                return self._adaptive(settings)
             return self._accumulated(settings)
         started = time.perf_counter()
         try:   # labelled as the reference it is (``<preset>-diffuse``) in logs and results
@@ -624,6 +634,157 @@ class StageJobs:
         self.batches[memo] = (batch, float(record["seconds"]))
         return batch
 
+    @property
+    def adaptive(self) -> bool:
+        """--until-resolved with adaptive allocation (`ALLOCATIONS`)."""
+        return self.options.until_resolved and self.options.allocation == "adaptive"
+
+    def _adaptive_key(self) -> dict:
+        """What the job keys of an adaptive round add (its references differ from a
+        whole-frame round's at the same spp)."""
+        k = self._batch_index(self.spp) if self.adaptive and self.spp else None
+        return {"allocation": "adaptive"} if k else {}
+
+    def _adaptive(self, settings) -> RenderResult:
+        """The adaptive ``--until-resolved`` reference of round k + 1 (``settings.spp`` = n0
+        2^k, what the round has spent per pixel on average): the pilot (batch 0, n0 spp over
+        the whole frame) is rendered and counted in the reference time but left out of the
+        estimate, since the allocation was computed from it; the estimate is pixel batches
+        1..k (`_allocation`: batch j adds n0 2^(j-1) samples per pixel on average, each
+        pixel's sample indices continued), so a pixel's samples were drawn after, and
+        independently of, what chose their number."""
+        k = self._batch_index(settings.spp)
+        first_spp = self.options.spp or UNTIL_START_SPP
+        self._reference_batch(settings.replace(spp=first_spp))   # spent, not in the estimate
+        moments, start = None, None
+        for j in range(1, k + 1):
+            counts = self._allocation(j)
+            part = self._pixel_batch(settings, j, counts, start or {})
+            moments = part if moments is None else moments.merged(part)
+            start = {i: (start or {}).get(i, 0) + c for i, c in counts.items()}
+        merged = moments.result(settings)
+        merged.settings = settings
+        merged.metadata["allocation"] = "adaptive"
+        if settings.seed == self._reference_settings().seed and \
+                settings.materials == self._reference_settings().materials:
+            self.adaptive_round = {
+                "estimate_samples": {i: int(c.sum()) for i, c in moments.counts.items()},
+                "batch_samples": {i: int(c.sum()) for i, c in counts.items()},
+                "batch_pixels_over_floor": {i: int((c > c.min()).sum())
+                                            for i, c in counts.items()},
+                "batch_max_spp": {i: int(c.max()) for i, c in counts.items()}}
+        return merged
+
+    def _pixel_batch(self, settings, index: int, counts: dict, start: dict):
+        """Adaptive batch ``index`` of the reference under ``settings`` (its seed, materials):
+        read back from ``DIR/_jobs/<stage>/reference/pixels-<key>.json`` and its
+        ``moments.npz`` (`PixelMoments`: counts and float64 sums), or rendered and recorded.
+        Its render seconds count towards the time budget when read back too."""
+        from gipipe.backends.mitsuba.reference import PixelMoments
+        from gipipe.backends.registry import get_backend
+
+        memo = (settings.replace(spp=1).to_json(), index)
+        if memo in self.batches:
+            batch, seconds = self.batches[memo]
+            self.reference_seconds += seconds
+            return batch
+        key = job_key(kind="reference-pixel-batch", digest=self.digest,
+                      settings=memo[0], index=index, counts=counts, start=start)
+        job = JobId(self.name, REFERENCE, f"pixels-{key[:16]}")
+        path = output_dir(Path(self.options.out) / JOBS_DIR, self.name, REFERENCE,
+                          job.preset) / "moments.npz"
+        with job_lock(self.options.out, job):
+            record = read_record(self.options.out, job, key)
+            batch = None
+            if record is not None:
+                with contextlib.suppress(OSError, ValueError, KeyError):
+                    batch = PixelMoments.load(path)
+            if batch is None:
+                batch = get_backend(REFERENCE).render_samples(self.scene, settings, counts,
+                                                              start)
+                for line in batch.log:
+                    log.info("%s/%s/%s: %s", self.name, REFERENCE, job.preset, line)
+                path.parent.mkdir(parents=True, exist_ok=True)
+                batch.save(path)
+                record = write_record(self.options.out, job, key, [], batch=index,
+                                      seed=settings.seed, seconds=batch.seconds,
+                                      samples={i: int(c.sum()) for i, c in counts.items()})
+                batch = PixelMoments.load(path)
+        self.reference_seconds += float(record["seconds"])
+        self.batches[memo] = (batch, float(record["seconds"]))
+        return batch
+
+    def _allocation(self, index: int) -> dict[str, np.ndarray]:
+        """The samples per pixel of adaptive batch ``index`` >= 1, per integrator: read back
+        from ``DIR/_jobs/<stage>/reference/<preset>.alloc-<index>.json`` (+ ``counts.npz``),
+        or computed (`allocate_batch`) from what the score folder holds at the end of round
+        ``index`` (its reference, the approximations' images, the pilot) and recorded before
+        any of its samples is traced, so a resumed run, or another Dask worker, traces the
+        same batch."""
+        if index in self.allocations:
+            return self.allocations[index]
+        options = self.options
+        job = JobId(self.name, REFERENCE, f"{options.reference_preset}.alloc-{index}")
+        key = job_key(kind="allocation", rounds=rounds_job(self)[1], index=index)
+        path = output_dir(Path(options.out) / JOBS_DIR, self.name, REFERENCE,
+                          job.preset) / "counts.npz"
+        with job_lock(options.out, job):
+            counts = None
+            if read_record(options.out, job, key) is not None:
+                with contextlib.suppress(OSError, ValueError):
+                    with np.load(path) as data:
+                        counts = {k: data[k] for k in data.files}
+            if counts is None:
+                seconds = self.reference_seconds   # reading the pilot back is not render time
+                counts, questions = self._allocate(index)
+                self.reference_seconds = seconds
+                from gipipe.io.atomic import atomic_path
+
+                path.parent.mkdir(parents=True, exist_ok=True)
+                with atomic_path(path) as tmp, open(tmp, "wb") as handle:
+                    np.savez_compressed(handle, **counts)
+                write_record(options.out, job, key, [], questions=questions,
+                             samples={i: int(c.sum()) for i, c in counts.items()})
+        self.allocations[index] = counts
+        return counts
+
+    def _allocate(self, index: int) -> tuple[dict[str, np.ndarray], dict]:
+        """`allocate_batch` for batch ``index`` from the score folder (see `_allocation`)."""
+        from gipipe.backends.registry import get_backend
+
+        options = self.options
+        first_spp = options.spp or UNTIL_START_SPP
+        reference = load_reference(options.out, self.name, options.reference_preset)
+        spp = reference.settings.to_dict().get("spp")
+        if spp != first_spp << (index - 1):
+            raise GipipeError(f"{self.name}: cannot allocate reference batch {index}: "
+                              f"{options.out} holds the reference of another round ({spp} spp,"
+                              f" not {first_spp << (index - 1)}); score into a fresh --out")
+        pilots = [self._reference_batch(self._reference_settings(offset, spp=first_spp))
+                  for offset in (0, NOISE_SEED_OFFSET)]
+        from gipipe.allocation import pilot_spread
+
+        # two pilots of first_spp each: their mean variance of the mean is V / first_spp
+        spread = {aov: pilot_spread((pilots[0].aovs[aov].variance.astype(np.float64)
+                                     + pilots[1].aovs[aov].variance) / 2.0, first_spp)
+                  for aov in pilots[0].aovs if pilots[0].aovs[aov].variance is not None}
+        renders = {}
+        for job in self.jobs():
+            if job.backend in (NOISE_BACKEND, REFERENCE) or (job.backend, job.preset) in renders:
+                continue
+            with contextlib.suppress(OSError, ValueError):
+                renders[(job.backend, job.preset)] = read_result(
+                    output_dir(options.out, self.name, job.backend, job.preset))
+        rows = decide_rankings(rank_pairs(self.name, renders, reference, self.regions))
+        budget = (first_spp << (index - 1)) * int(np.prod(
+            next(iter(reference.aovs.values())).data.shape[:2]))
+        from gipipe.backends.mitsuba.reference import integrator_of
+
+        plan = self.scene.effects.restricted(get_backend(REFERENCE).effects)
+        integrators = sorted({integrator_of(a) for a in plan.aovs})
+        return allocate_batch(renders, reference, spread, self.regions, rows, integrators,
+                              budget)
+
     def _record(self, job: JobId, key: str, rows: list[dict], extra=None):
         record = write_record(self.options.out, job, key, rows, **(extra or {}))
         self.records.append(record)
@@ -650,7 +811,7 @@ class StageJobs:
                  "own_rel_stderr": reference_rel_stderr(self.reference, None)
                  if self.reference is not None else {},
                  "regions": self.regions, "reference_seconds": self.reference_seconds,
-                 "warnings": list(self.scene.warnings)}
+                 "warnings": list(self.scene.warnings), "adaptive_round": self.adaptive_round}
         if self.options.until_resolved:
             job, key = rounds_job(self)
             found.update(rounds_job=list(job), rounds_key=key,
@@ -693,7 +854,7 @@ class StageJobs:
         settings with another seed, rendered under the noise backend; `RenderResult.mean_of`), or
         the single render when ``twin`` is None."""
         key = job_key(kind="reference", digest=self.digest, settings=settings.to_json(),
-                      twin=None if twin is None else twin.to_json())
+                      twin=None if twin is None else twin.to_json(), **self._adaptive_key())
         job = JobId(self.name, REFERENCE, preset, self.frame)
         folders = [output_dir(self.options.out, self.name, b, preset, self.frame)
                    for b in (REFERENCE, NOISE_BACKEND)]
@@ -781,7 +942,8 @@ class StageJobs:
         key = job_key(kind="score", digest=self.digest, backend=backend, preset=preset,
                       settings=settings.to_json(), reference=reference_settings,
                       twin=self.reference.halves is not None,
-                      band=self.options.edge_band_px, flip=self.options.flip)
+                      band=self.options.edge_band_px, flip=self.options.flip,
+                      **self._adaptive_key())
         with job_lock(self.options.out, job, blocking) as held:
             if not held:
                 return False
@@ -1285,18 +1447,77 @@ def until_resolved(stage: StageJobs, run_jobs, console=None) -> tuple[list[dict]
     while True:
         stage.spp, stage.records, stage.diffuse_reference = spp, [], None
         stage.reference_seconds = 0.0   # the batches say what the reference took (recorded)
+        stage.adaptive_round = {}
         stage.run_reference()
         run_jobs(stage.jobs())
         rows = decide_rankings(stage_rankings(options.out, stage.name, stage.records,
                                               options.reference_preset, stage.regions,
                                               stage.reference_spp))
-        rounds.append(round_verdict(rows, spp, stage.reference_seconds, options))
+        rounds.append(round_verdict(rows, spp, stage.reference_seconds, options,
+                                    stage.adaptive_round))
         write_record(options.out, job, key, [], rounds=rounds)
         if console is not None:
             console.print(round_line(stage.name, rounds[-1]))
         if rounds[-1]["stop"]:
             return rows, rounds
         spp *= 2
+
+
+def allocate_batch(renders: dict, reference: RenderResult, spread: dict, regions: dict,
+                   rows: list[dict], integrators, budget: int) -> tuple[dict, dict]:
+    """The samples per pixel of one adaptive ``--until-resolved`` batch (`gipipe.allocation`),
+    per integrator (``ao``, ``path``): ``budget`` samples each, over pixels by the Neyman
+    weights of its questions, where some question of it is open; the floor alone where none
+    is. Questions: every ranked pair of ``rows`` (decided rankings against the mean
+    ``reference``; a decided pair keeps a weight, at most 1 / its variance, so its pixels are
+    not starved), and every debiased MSE over the ranked regions whose standard error is over
+    `RESOLVED_REL_STDERR` of it. ``spread``: AOV -> the per-sample spread of the reference
+    (from the pilot), the shape of the AOV. Returns ({integrator: (h, w) int64}, {integrator:
+    {"open_pairs", "pairs", "open_mses"}})."""
+    from gipipe import allocation as A
+    from gipipe.backends.mitsuba.reference import integrator_of
+
+    shape = next(iter(reference.aovs.values())).data.shape[:2]
+    questions = {i: [] for i in integrators}
+    counted = {i: {"pairs": 0, "open_pairs": 0, "open_mses": 0} for i in integrators}
+    for row in rows:
+        aov, integrator = row["aov"], integrator_of(row["aov"])
+        if integrator not in questions or aov not in spread:
+            continue
+        xa = renders[(row["a"], row["a_preset"])].aovs[aov].data
+        xb = renders[(row["b"], row["b_preset"])].aovs[aov].data
+        weight = A.pixel_weight(xa.astype(np.float64) - xb, spread[aov],
+                                regions.get(row["region"]))
+        decided_var = A.decided_variance(row["delta"], row["mse_a"], row["mse_b"],
+                                         row["z_threshold"], EQUIVALENCE_REL, EQUIVALENCE_ABS)
+        questions[integrator].append((A.question_lambda(decided_var, row["se"] ** 2), weight,
+                                      not pair_decided(row)))
+        counted[integrator]["pairs"] += 1
+        counted[integrator]["open_pairs"] += not pair_decided(row)
+    for render in renders.values():
+        for aov, found in render.aovs.items():
+            integrator = integrator_of(aov)
+            if integrator not in questions or aov not in spread or aov not in reference.aovs:
+                continue
+            r, v = reference.aovs[aov].data, reference.aovs[aov].variance
+            for region in RANKING_REGIONS:
+                if region not in regions:
+                    continue
+                mse, se = M.mse_debiased(found.data, r, v, regions[region])
+                target = RESOLVED_REL_STDERR * mse
+                if mse <= 0 or se <= target:
+                    continue
+                error = np.sqrt(np.maximum((found.data.astype(np.float64) - r) ** 2 - v, 0.0))
+                weight = A.pixel_weight(error, spread[aov], regions[region])
+                questions[integrator].append((A.question_lambda(target ** 2, se ** 2), weight,
+                                              True))
+                counted[integrator]["open_mses"] += 1
+    counts = {}
+    for integrator, found in questions.items():
+        weight = A.combined_weight((lam, u) for lam, u, _ in found) \
+            if any(is_open for _, _, is_open in found) else None
+        counts[integrator] = A.allocate(weight, budget, shape)
+    return counts, counted
 
 
 def rounds_job(stage: StageJobs) -> tuple[JobId, str]:
@@ -1309,7 +1530,7 @@ def rounds_job(stage: StageJobs) -> tuple[JobId, str]:
     key = job_key(kind="until-resolved", digest=stage.digest, settings=settings.to_json(),
                   first=options.spp or UNTIL_START_SPP, budget=_time_budget(options),
                   jobs=[list(j) for j in stage.jobs()], band=options.edge_band_px,
-                  materials=options.reference_materials)
+                  materials=options.reference_materials, allocation=options.allocation)
     return JobId(stage.name, REFERENCE, f"{options.reference_preset}.rounds"), key
 
 
@@ -1362,7 +1583,8 @@ def until_resolved_rounds(paths: list[str], run_round, out: Path, options: Score
                                                       options.reference_preset,
                                                       info["regions"], info["reference_spp"]))
                 history.append(round_verdict(rows, info["reference_spp"],
-                                             info["reference_seconds"], options))
+                                             info["reference_seconds"], options,
+                                             info.get("adaptive_round")))
                 write_record(out, JobId(*info["rounds_job"]), info["rounds_key"], [],
                              rounds=history)
                 if console is not None:
@@ -1378,9 +1600,12 @@ def _time_budget(options: ScoreOptions) -> float:
     return options.time_budget_s if options.time_budget_s is not None else UNTIL_TIME_BUDGET_S
 
 
-def round_verdict(rows: list[dict], spp: int, seconds: float, options: ScoreOptions) -> dict:
-    """One ``--until-resolved`` round of a stage from its decided rankings ``rows``: spp,
-    seconds (the reference time so far), pairs, open, and stop (None: double the spp)."""
+def round_verdict(rows: list[dict], spp: int, seconds: float, options: ScoreOptions,
+                  adaptive: dict | None = None) -> dict:
+    """One ``--until-resolved`` round of a stage from its decided rankings ``rows``: spp (per
+    pixel spent so far, on average), seconds (the reference time so far), pairs, open, stop
+    (None: double the spp), allocation; an adaptive round adds what its estimate is made of
+    (``adaptive``: `StageJobs.adaptive_round`)."""
     from gipipe.backends.mitsuba.reference import MAX_SPP
 
     budget = _time_budget(options)
@@ -1396,13 +1621,18 @@ def round_verdict(rows: list[dict], spp: int, seconds: float, options: ScoreOpti
     else:
         stop = None
     return {"spp": spp, "seconds": seconds, "pairs": len(rows), "open": open_pairs,
-            "stop": stop}
+            "stop": stop, "allocation": options.allocation, **(adaptive or {})}
 
 
 def round_line(name: str, found: dict) -> str:
     """The console line of one round."""
+    batch = found.get("batch_samples") or {}
+    where = "; ".join(f"{i}: {n} samples, {found['batch_pixels_over_floor'][i]} pixels over "
+                      f"the floor, at most {found['batch_max_spp'][i]} spp"
+                      for i, n in sorted(batch.items()))
     return (f"{name}: reference {found['spp']} spp, {found['seconds']:.2f} s: "
             f"{found['pairs'] - found['open']} of {found['pairs']} pairs decided"
+            + (f" (last batch {where})" if where else "")
             + (f" (stop: {found['stop']})" if found["stop"] else ""))
 
 

@@ -232,7 +232,8 @@ def run_sweep(stages, options: ScoreOptions, console=None) -> SweepSummary:
                            reference_materials=options.reference_materials,
                            until_resolved=options.until_resolved,
                            time_budget_s=options.time_budget_s, frames=options.frames,
-                           skip_unavailable=options.skip_unavailable)
+                           skip_unavailable=options.skip_unavailable,
+                           allocation=options.allocation)
     summary = run_score(stages, options, console)
     if not summary.rows:   # every stage failed: no empty pareto.csv either
         return SweepSummary(summary, None, [])

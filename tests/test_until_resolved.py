@@ -96,6 +96,44 @@ def test_the_time_budget_stops_the_loop_with_pairs_open(tmp_path, monkeypatch):
     assert rounds[0]["open"] > 0 and rounds[0]["stop"] == "time budget 1e-06 s", rounds
 
 
+def _small_runs(tmp_path, allocation: str):
+    gl = tuple(n for n in _ao_backends() if n != "bake")   # deterministic, fast
+    # 8x8 from 4 spp: ssao and ssdo nearly tie, so the loop goes on for a few rounds
+    return run_score([STAGE], ScoreOptions(out=tmp_path / allocation, backends=gl,
+                                           resolution=(8, 8), flip=False, seed=0, spp=4,
+                                           until_resolved=True, allocation=allocation))
+
+
+def test_adaptive_rounds_spend_their_samples_where_the_open_pairs_differ(tmp_path,
+                                                                          monkeypatch):
+    """After the whole-frame pilot, each round adds as many samples as all before it (the
+    ladder of the whole-frame loop), spread over pixels by the open pairs' weights and
+    recorded (allocations and pixel batches under DIR/_jobs); the verdicts are the
+    whole-frame loop's."""
+    monkeypatch.setenv("GIPIPE_CACHE", str(tmp_path / "cache"))
+    adaptive = _small_runs(tmp_path, "adaptive")
+    whole = _small_runs(tmp_path, "whole-frame")
+    assert adaptive.exit_code == whole.exit_code == 0
+    (rounds,) = adaptive.rounds.values()
+    assert len(rounds) >= 2 and rounds[-1]["stop"] == "decided", rounds
+    assert [r["spp"] for r in rounds] == [4 << k for k in range(len(rounds))]
+    pixels = 8 * 8
+    for k, found in enumerate(rounds[1:]):
+        assert found["allocation"] == "adaptive"
+        assert found["batch_samples"] == {"ao": (4 << k) * pixels}    # the ladder's budget
+        assert found["estimate_samples"] == {"ao": 4 * ((2 << k) - 1) * pixels}  # no pilot
+        # the surfaces are two rows of the 8x8 frame: the rest keeps the floor
+        assert found["batch_pixels_over_floor"]["ao"] < pixels // 2
+        assert found["batch_max_spp"]["ao"] > 4 * (4 << k)
+    folder = tmp_path / "adaptive" / "_jobs" / STAGE.stem / "reference"
+    assert len(list(folder.glob("default.alloc-*.json"))) == len(rounds) - 1
+    assert len(list(folder.glob("pixels-*.json"))) == 2 * (len(rounds) - 1)
+    assert _verdicts(adaptive.rankings) == _verdicts(whole.rankings)
+    (ladder,) = whole.rounds.values()
+    assert all(r["allocation"] == "whole-frame" and "batch_samples" not in r for r in ladder)
+    assert not list((tmp_path / "whole-frame" / "_jobs").rglob("pixels-*.json"))
+
+
 def _until_command(out: Path) -> list[str]:
     return [sys.executable, "-m", "gipipe", "score", str(STAGE), "--resolution", "32x32",
             "--backends", ",".join(_ao_backends()), "--no-flip", "--seed", "0",
@@ -126,13 +164,15 @@ def test_a_killed_run_resumes_from_its_recorded_batches(tmp_path):
     if run.poll() is None:
         os.kill(run.pid, signal.SIGKILL)
     assert run.wait() == -signal.SIGKILL, "the run finished before it could be killed"
-    batches = {p: p.stat().st_mtime_ns for p in folder.glob("batch-*.json")}
+    batches = {p: p.stat().st_mtime_ns for pattern in ("batch-*.json", "pixels-*.json",
+                                                       "default.alloc-*.json")
+               for p in folder.glob(pattern)}
     assert len(batches) >= 2, batches          # the first round's two references at least
     resumed = subprocess.run(_until_command(out), env=env, capture_output=True, text=True,
                              timeout=900)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert f"resumed at {2 * UNTIL_START_SPP} spp after 1 recorded round(s)" in resumed.stderr
-    # A batch record is written only when its batch is traced.
+    # A batch record is written only when its batch is traced (an allocation when computed).
     assert {p: p.stat().st_mtime_ns for p in batches} == batches
     assert (out / "rankings.csv").read_text() == (tmp_path / "whole" / "rankings.csv").read_text()
     assert _rows_but_timings(out / "metrics.csv") == \
@@ -148,6 +188,8 @@ def test_a_killed_run_resumes_from_its_recorded_batches(tmp_path):
     (["--until-resolved", "--backends", "ONE,reference"], "two approximations"),
     (["--until-resolved", "--backends", "ONE,ONE"], "two approximations"),
     (["--until-resolved", "--backends", "ONE,no_such_backend"], "no_such_backend"),
+    (["--allocation", "adaptive"], "--until-resolved"),
+    (["--until-resolved", "--allocation", "some"], "--allocation"),
 ])
 def test_bad_until_resolved_flags_are_one_line_and_exit_2(cli, tmp_path, flags, needle):
     one = _ao_backends()[0]
