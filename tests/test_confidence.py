@@ -9,6 +9,11 @@ within the sampling interval of its own spread), and the debiased MSE's mean ove
 the seeds matches the high-spp value within 2 standard errors (the raw MSE does not: its bias is
 the reference's variance).
 
+The same holds with the adaptive allocation of ``--until-resolved`` (`gipipe.score.allocate_batch`):
+each seed pair's low-spp reference is the pilot; a batch of the same total samples is spread
+over pixels by the Neyman weights of every pair (all held open) and the debiased MSEs, traced
+with fresh sample streams, and its z against the high-spp value has unit spread too.
+
 ``GIPIPE_CALIBRATION_SEEDS`` (default 24) sets the number of seed pairs; 100 gave the figures in
 docs/scoring.md.
 """
@@ -32,6 +37,7 @@ RESOLUTION = (16, 16)
 LOW_SPP = 16        # per render; the mean reference has 32
 HIGH_SPP = 4096     # per render: its variance is 1/256 of the low one's, negligible in z
 TWIN = 500_000      # seed offset of each pair's second render
+ADAPTIVE = 250_000  # seed offset of the adaptive batch (its streams differ from the pilot's)
 Z_STD_RANGE = (0.8, 1.2)
 
 
@@ -86,14 +92,39 @@ def calibration():
                 for s in (seed, seed + TWIN)]
         return RenderResult.mean_of(*pair)
 
+    def adaptive(seed: int, pilot: RenderResult) -> tuple[RenderResult, dict]:
+        """The adaptive batch after ``pilot``: LOW_SPP x pixels samples per integrator and
+        reference, by `score.allocate_batch` with every pair held open."""
+        from gipipe.allocation import pilot_spread
+
+        regions = {"surfaces": surfaces}
+        rows = score.decide_rankings(score.rank_pairs("calibration", results, pilot, regions))
+        for row in rows:
+            row["verdict"], row["equivalent"] = "tie", False
+        spread = {aov: pilot_spread((pilot.halves[0].aovs[aov].variance.astype(np.float64)
+                                     + pilot.halves[1].aovs[aov].variance) / 2, LOW_SPP)
+                  for aov in pilot.aovs}
+        counts, _ = score.allocate_batch(results, pilot, spread, regions, rows, ("ao", "path"),
+                                         LOW_SPP * surfaces.size)
+        backend = get_backend("reference")
+        pair = []
+        for s in (seed + ADAPTIVE, seed + ADAPTIVE + TWIN):
+            settings = backend.settings_for("default", scene, seed=s, cache_dir="off",
+                                            pixel_sampling=score.SCORE_PIXEL_SAMPLING)
+            pair.append(backend.render_samples(scene, settings, counts).result(settings))
+        return RenderResult.mean_of(*pair), counts
+
     # Every real-time backend of the registry: deterministic images, scored as they are.
     names = sorted(n for n in available_backends()
                    if type(get_backend(n)).__module__.startswith("gipipe.backends.gl"))
-    renders = {n: render_scene(scene, n, "default").images for n in names}
+    results = {(n, "default"): render_scene(scene, n, "default") for n in names}
+    renders = {n: results[(n, "default")].images for n in names}
     high = reference(10 ** 6, HIGH_SPP)
-    found = {"z": {}, "mse": {}}
+    found = {"z": {}, "mse": {}, "z_adaptive": {}, "counts": []}
     for seed in range(SEEDS):
         low = reference(seed, LOW_SPP)
+        spent, counts = adaptive(seed, low)
+        found["counts"].append(counts)
         for aov in ("ao", "beauty"):
             have = [n for n in names if aov in renders[n]]
             for a, b in itertools.combinations(have, 2):
@@ -101,6 +132,9 @@ def calibration():
                 delta, se = M.mse_delta(xa, xb, low.images[aov], low.variances[aov], surfaces)
                 truth, _ = M.mse_delta(xa, xb, high.images[aov], high.variances[aov], surfaces)
                 found["z"].setdefault((aov, a, b), []).append((delta - truth) / se)
+                delta, se = M.mse_delta(xa, xb, spent.images[aov], spent.variances[aov],
+                                        surfaces)
+                found["z_adaptive"].setdefault((aov, a, b), []).append((delta - truth) / se)
             for n in have:
                 x = renders[n][aov]
                 debiased, se = M.mse_debiased(x, low.images[aov], low.variances[aov], surfaces)
@@ -112,16 +146,11 @@ def calibration():
     return found
 
 
-def test_pair_z_scores_have_unit_spread_for_ao_and_rgb(calibration):
-    """Per AOV, the spread of every pair's z over the seeds, pooled, is within 0.8-1.2. Each
-    pair's own spread is judged by its sampling law: with n seeds, (n - 1) s^2 ~ chi^2(n - 1)
-    for a calibrated z, so one pair is out when s falls outside that law's two-sided interval at
-    a family-wise 0.01 (Sidak over the pairs). A fixed band per pair would not do: at 24 seeds
-    s itself has a standard error of about 0.15, so each added backend adds pairs that land
-    outside 0.8-1.2 by chance (1.22 for one pair at 24 seeds, 0.93-1.03 at 100)."""
+def _judge_unit_spread(zs: dict) -> None:
+    """Pooled per AOV within `Z_STD_RANGE`, each pair within its chi^2 sampling interval
+    (`test_pair_z_scores_have_unit_spread_for_ao_and_rgb` says why)."""
     from scipy.stats import chi2
 
-    zs = calibration["z"]
     assert {aov for aov, _, _ in zs} == {"ao", "beauty"}, sorted(zs)
     pooled = {aov: float(np.std(np.concatenate([z for (a, _, _), z in zs.items() if a == aov]),
                                 ddof=1)) for aov in ("ao", "beauty")}
@@ -134,6 +163,27 @@ def test_pair_z_scores_have_unit_spread_for_ao_and_rgb(calibration):
     bad = {k: round(v, 3) for k, v in spreads.items() if not low <= v <= high}
     assert not bad, (f"pair z spreads outside their sampling interval [{low:.2f}, {high:.2f}] "
                      f"over {SEEDS} seed pairs: {bad}")
+
+
+def test_pair_z_scores_with_adaptive_allocation_have_unit_spread_for_ao_and_rgb(calibration):
+    """The adaptive batch (pixels weighted by where the pairs differ and the pilot is noisy,
+    fresh sample streams): the same judgement as for the whole-frame reference, and the
+    allocation is far from uniform (else this would test nothing new)."""
+    assert SEEDS >= 20
+    for counts in calibration["counts"]:
+        for integrator, c in counts.items():
+            assert c.max() >= 8 * c.min(), (integrator, int(c.min()), int(c.max()))
+    _judge_unit_spread(calibration["z_adaptive"])
+
+
+def test_pair_z_scores_have_unit_spread_for_ao_and_rgb(calibration):
+    """Per AOV, the spread of every pair's z over the seeds, pooled, is within 0.8-1.2. Each
+    pair's own spread is judged by its sampling law: with n seeds, (n - 1) s^2 ~ chi^2(n - 1)
+    for a calibrated z, so one pair is out when s falls outside that law's two-sided interval at
+    a family-wise 0.01 (Sidak over the pairs). A fixed band per pair would not do: at 24 seeds
+    s itself has a standard error of about 0.15, so each added backend adds pairs that land
+    outside 0.8-1.2 by chance (1.22 for one pair at 24 seeds, 0.93-1.03 at 100)."""
+    _judge_unit_spread(calibration["z"])
 
 
 def test_debiased_mse_at_low_spp_matches_high_spp_within_two_standard_errors(calibration):
