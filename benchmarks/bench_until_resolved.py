@@ -20,9 +20,10 @@ reference renders (the batches' recorded render seconds), the whole score's wall
 (renders and metrics; until-resolved repeats the metrics each round), the pairs decided, and
 whether the decided verdicts are identical to the whole-frame loop's (the same pairs decided,
 the same way). The goal: adaptive >= 5x less reference time than whole-frame on the Cornell
-box, with identical verdicts. A warm-up run at 2 spp first compiles Mitsuba's kernels (the
-first render of a process pays that), so no timed run does. Exit code 1 when adaptive and
-whole-frame decide a pair differently.
+box, with identical verdicts. A warm-up run at 2 spp per stage first compiles Mitsuba's kernels
+(the first render of a process pays that), and a batch of per-pixel samples per stage compiles the
+adaptive batches' kernels (for both material modes), so no timed run does. Exit code 1 when
+adaptive and whole-frame decide a pair differently.
 """
 from __future__ import annotations
 
@@ -46,6 +47,24 @@ def _run(stage, out: Path, resolution: int, **options):
                                               resolution=(resolution, resolution),
                                               flip=False, seed=0, **options))
     return summary, time.perf_counter() - started
+
+
+def _warm_up(stage, resolution: int) -> None:
+    """Compile the kernels of the adaptive batches (`ReferenceBackend.render_samples`) for
+    ``stage``: a few samples per pixel, in both material modes."""
+    import numpy as np
+
+    from gipipe import score
+    from gipipe.backends.registry import get_backend
+    from gipipe.scene import load_stage
+
+    backend = get_backend("reference")
+    scene = load_stage(stage, resolution=(resolution, resolution))
+    counts = {k: np.full((resolution, resolution), 2) for k in ("ao", "path")}
+    for materials in ("auto", "diffuse"):
+        settings = backend.settings_for("default", scene, cache_dir="off", materials=materials,
+                                        pixel_sampling=score.SCORE_PIXEL_SAMPLING)
+        backend.render_samples(scene, settings, counts)
 
 
 def _verdicts(rankings) -> dict:
@@ -82,7 +101,9 @@ def main(argv=None) -> int:
           f"{'decided':>9s} {'identical':>9s}  ladder")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        _run(stages[0], tmp / "warm", args.resolution, spp=2)
+        for stage in stages:
+            _run(stage, tmp / "warm" / stage.stem, args.resolution, spp=2)
+            _warm_up(stage, args.resolution)
         for stage in stages:
             found = {}
             for method, options in methods.items():

@@ -61,6 +61,7 @@ from pathlib import Path
 import numpy as np
 
 from gipipe import __version__
+from gipipe import allocation as A
 from gipipe import metrics as M
 from gipipe.backends.base import RenderResult
 from gipipe.errors import BackendUnavailable, GipipeError, StageError
@@ -762,10 +763,8 @@ class StageJobs:
                               f" not {first_spp << (index - 1)}); score into a fresh --out")
         pilots = [self._reference_batch(self._reference_settings(offset, spp=first_spp))
                   for offset in (0, NOISE_SEED_OFFSET)]
-        from gipipe.allocation import pilot_spread
-
         # two pilots of first_spp each: their mean variance of the mean is V / first_spp
-        spread = {aov: pilot_spread((pilots[0].aovs[aov].variance.astype(np.float64)
+        spread = {aov: A.pilot_spread((pilots[0].aovs[aov].variance.astype(np.float64)
                                      + pilots[1].aovs[aov].variance) / 2.0, first_spp)
                   for aov in pilots[0].aovs if pilots[0].aovs[aov].variance is not None}
         renders = {}
@@ -778,12 +777,10 @@ class StageJobs:
         rows = decide_rankings(rank_pairs(self.name, renders, reference, self.regions))
         budget = (first_spp << (index - 1)) * int(np.prod(
             next(iter(reference.aovs.values())).data.shape[:2]))
-        from gipipe.backends.mitsuba.reference import integrator_of
-
-        plan = self.scene.effects.restricted(get_backend(REFERENCE).effects)
-        integrators = sorted({integrator_of(a) for a in plan.aovs})
-        return allocate_batch(renders, reference, spread, self.regions, rows, integrators,
-                              budget)
+        backend = get_backend(REFERENCE)
+        plan = self.scene.effects.restricted(backend.effects)
+        groups = {aov: backend.integrator_of(aov) for aov in plan.aovs}
+        return allocate_batch(renders, reference, spread, self.regions, rows, groups, budget)
 
     def _record(self, job: JobId, key: str, rows: list[dict], extra=None):
         record = write_record(self.options.out, job, key, rows, **(extra or {}))
@@ -1464,9 +1461,10 @@ def until_resolved(stage: StageJobs, run_jobs, console=None) -> tuple[list[dict]
 
 
 def allocate_batch(renders: dict, reference: RenderResult, spread: dict, regions: dict,
-                   rows: list[dict], integrators, budget: int) -> tuple[dict, dict]:
+                   rows: list[dict], groups: dict[str, str], budget: int) -> tuple[dict, dict]:
     """The samples per pixel of one adaptive ``--until-resolved`` batch (`gipipe.allocation`),
-    per integrator (``ao``, ``path``): ``budget`` samples each, over pixels by the Neyman
+    per integrator (``groups``: AOV -> the integrator that renders it, e.g. ``ao``, ``path``:
+    `ReferenceBackend.integrator_of`): ``budget`` samples each, over pixels by the Neyman
     weights of its questions, where some question of it is open; the floor alone where none
     is. Questions: every ranked pair of ``rows`` (decided rankings against the mean
     ``reference``; a decided pair keeps a weight, at most 1 / its variance, so its pixels are
@@ -1474,15 +1472,13 @@ def allocate_batch(renders: dict, reference: RenderResult, spread: dict, regions
     `RESOLVED_REL_STDERR` of it. ``spread``: AOV -> the per-sample spread of the reference
     (from the pilot), the shape of the AOV. Returns ({integrator: (h, w) int64}, {integrator:
     {"open_pairs", "pairs", "open_mses"}})."""
-    from gipipe import allocation as A
-    from gipipe.backends.mitsuba.reference import integrator_of
-
     shape = next(iter(reference.aovs.values())).data.shape[:2]
-    questions = {i: [] for i in integrators}
-    counted = {i: {"pairs": 0, "open_pairs": 0, "open_mses": 0} for i in integrators}
+    questions = {i: [] for i in sorted(set(groups.values()))}
+    counted = {i: {"pairs": 0, "open_pairs": 0, "open_mses": 0} for i in questions}
     for row in rows:
-        aov, integrator = row["aov"], integrator_of(row["aov"])
-        if integrator not in questions or aov not in spread:
+        aov = row["aov"]
+        integrator = groups.get(aov)
+        if integrator is None or aov not in spread:
             continue
         xa = renders[(row["a"], row["a_preset"])].aovs[aov].data
         xb = renders[(row["b"], row["b_preset"])].aovs[aov].data
@@ -1496,8 +1492,8 @@ def allocate_batch(renders: dict, reference: RenderResult, spread: dict, regions
         counted[integrator]["open_pairs"] += not pair_decided(row)
     for render in renders.values():
         for aov, found in render.aovs.items():
-            integrator = integrator_of(aov)
-            if integrator not in questions or aov not in spread or aov not in reference.aovs:
+            integrator = groups.get(aov)
+            if integrator is None or aov not in spread or aov not in reference.aovs:
                 continue
             r, v = reference.aovs[aov].data, reference.aovs[aov].variance
             for region in RANKING_REGIONS:

@@ -104,9 +104,10 @@ def calibration():
         spread = {aov: pilot_spread((pilot.halves[0].aovs[aov].variance.astype(np.float64)
                                      + pilot.halves[1].aovs[aov].variance) / 2, LOW_SPP)
                   for aov in pilot.aovs}
-        counts, _ = score.allocate_batch(results, pilot, spread, regions, rows, ("ao", "path"),
-                                         LOW_SPP * surfaces.size)
         backend = get_backend("reference")
+        groups = {aov: backend.integrator_of(aov) for aov in pilot.aovs}
+        counts, _ = score.allocate_batch(results, pilot, spread, regions, rows, groups,
+                                         LOW_SPP * surfaces.size)
         pair = []
         for s in (seed + ADAPTIVE, seed + ADAPTIVE + TWIN):
             settings = backend.settings_for("default", scene, seed=s, cache_dir="off",

@@ -289,9 +289,10 @@ def sample_streams(seed: int, pixel, sample) -> SampleStreamSampler:
     ``pixel[i]`` (mi.UInt32 each) under ``seed``. Two TEA encryptions: (pixel, sample) -> 64
     bits, xor the seed's 64-bit hash, encrypt again. For one seed the map is a bijection (no two
     samples share a stream); across seeds a shared stream needs a 64-bit coincidence."""
-    k0, k1 = _mix_seed(seed, 0x51A7), _mix_seed(seed, 0x51A8)
+    # opaque: one kernel serves every seed (a literal would compile one per seed)
+    k0, k1 = (dr.opaque(mi.UInt32, _mix_seed(seed, i)) for i in (0x51A7, 0x51A8))
     u0, u1 = mi.sample_tea_32(pixel, sample)
-    v0, v1 = mi.sample_tea_32(u0 ^ mi.UInt32(k0), u1 ^ mi.UInt32(k1))
+    v0, v1 = mi.sample_tea_32(u0 ^ k0, u1 ^ k1)
     rng = mi.PCG32()
     rng.seed(mi.UInt64(v0), mi.UInt64(v1))
     return SampleStreamSampler(rng)

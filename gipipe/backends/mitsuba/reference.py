@@ -129,6 +129,11 @@ class ReferenceBackend(Backend):
             raise BackendUnavailable(f"reference: Mitsuba variant {variant} is not available "
                                      f"here (available: {', '.join(mi.variants())})")
 
+    @staticmethod
+    def integrator_of(aov: str) -> str:
+        """The integrator that renders ``aov`` (the keys of `render_samples`' counts)."""
+        return integrator_of(aov)
+
     def render_samples(self, scene, settings: ReferenceSettings, counts: dict,
                        first: dict | None = None) -> "PixelMoments":
         """Trace ``counts[integrator]`` ((h, w) integers) samples per pixel, sample indices
