@@ -216,8 +216,9 @@ def test_until_resolved_on_the_cluster_decides_as_the_local_loop_and_resumes(clu
     assert [r["spp"] for r in there.rounds["wall_foot"]] == ladder
     assert (out / "rankings.csv").read_text() == (tmp_path / "here" / "rankings.csv").read_text()
     assert metric_rows(out / "metrics.csv") == metric_rows(tmp_path / "here" / "metrics.csv")
-    batches = {p: p.stat().st_mtime_ns for p in (out / "_jobs" / "wall_foot" / "reference")
-               .glob("batch-*.json")}
+    # the pilot batches (batch-*), then one pixel batch per reference and round (pixels-*)
+    batches = {p: p.stat().st_mtime_ns for pattern in ("batch-*.json", "pixels-*.json")
+               for p in (out / "_jobs" / "wall_foot" / "reference").glob(pattern)}
     assert len(batches) == 2 * len(ladder)       # each round adds one batch per reference
     console = Console(file=io.StringIO(), width=200)
     again = run_score(STAGES[:1], options, console=console)
