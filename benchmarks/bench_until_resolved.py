@@ -22,13 +22,16 @@ whether the decided verdicts are identical to the whole-frame loop's (the same p
 the same way). The goal: adaptive >= 5x less reference time than whole-frame on the Cornell
 box, with identical verdicts. A warm-up run at 2 spp per stage first compiles Mitsuba's kernels
 (the first render of a process pays that), and a batch of per-pixel samples per stage compiles the
-adaptive batches' kernels (for both material modes), so no timed run does. Exit code 1 when
+adaptive batches' kernels (for both material modes), so no timed run does; ``--repeat N`` runs
+each method N times and prints the median times (at 24-32 px a reference render takes ~0.05 s,
+and on shared cores one preemption moves it by more). Exit code 1 when
 adaptive and whole-frame decide a pair differently.
 """
 from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import sys
 import tempfile
 import time
@@ -87,6 +90,9 @@ def main(argv=None) -> int:
     parser.add_argument("--fixed-spp", default="256,1024", help="comma-separated spp")
     parser.add_argument("--stages", default="stages/wall_foot.usda,stages/cornell_box.usda")
     parser.add_argument("--markdown", action="store_true", help="also print a markdown table")
+    parser.add_argument("--repeat", type=int, default=1,
+                        help="runs per stage and method; the times are their medians (a run "
+                             "repeats the same samples and verdicts)")
     args = parser.parse_args(argv)
     if args.quick:
         args.resolution = 16
@@ -104,11 +110,13 @@ def main(argv=None) -> int:
         for stage in stages:
             _run(stage, tmp / "warm" / stage.stem, args.resolution, spp=2)
             _warm_up(stage, args.resolution)
-        for stage in stages:
             found = {}
             for method, options in methods.items():
-                summary, wall = _run(stage, tmp / stage.stem / method.replace(" ", ""),
-                                     args.resolution, **options)
+                runs = [_run(stage, tmp / stage.stem / f"{method.replace(' ', '')}-{k}",
+                             args.resolution, **options) for k in range(args.repeat)]
+                summary = runs[0][0]
+                seconds = statistics.median(sum(r.reference_seconds.values()) for r, _ in runs)
+                wall = statistics.median(w for _, w in runs)
                 if summary.exit_code != 0 or not summary.rankings:
                     print(f"{stage.stem:16s} {method:12s} failed or nothing ranked: "
                           f"{summary.failures[:2]}")
@@ -119,7 +127,7 @@ def main(argv=None) -> int:
                 found[method] = verdicts
                 pairs = len(summary.rankings)
                 table.append({"stage": stage.stem, "method": method, "spp": spp,
-                              "seconds": sum(summary.reference_seconds.values()),
+                              "seconds": seconds,
                               "wall": wall, "decided": len(verdicts), "pairs": pairs,
                               "ladder": " -> ".join(str(r["spp"]) for r in rounds)
                               if rounds else ""})

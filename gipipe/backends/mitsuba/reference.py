@@ -471,7 +471,7 @@ def render_pixel_samples(scene, settings: ReferenceSettings, plan, ao_radius: fl
             integrator = mi.load_dict({"type": "gipipe_ao",
                                        "radius": translated.length_to_mitsuba(ao_radius)})
         else:
-            integrator, why = _path_integrator(settings, aovs)
+            integrator, _ = _path_integrator(settings, aovs)
         n = np.asarray(counts[name], np.int64)
         start = np.asarray(first.get(name, np.zeros((h, w), np.int64)), np.int64)
         sums = integrators_mod.render_pixel_moments(
