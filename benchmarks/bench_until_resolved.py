@@ -90,6 +90,8 @@ def main(argv=None) -> int:
     parser.add_argument("--fixed-spp", default="256,1024", help="comma-separated spp")
     parser.add_argument("--stages", default="stages/wall_foot.usda,stages/cornell_box.usda")
     parser.add_argument("--markdown", action="store_true", help="also print a markdown table")
+    parser.add_argument("--time-budget", type=float, default=None,
+                        help="--until-resolved's reference seconds per stage (default 600)")
     parser.add_argument("--repeat", type=int, default=1,
                         help="runs per stage and method; the times are their medians (a run "
                              "repeats the same samples and verdicts)")
@@ -97,8 +99,10 @@ def main(argv=None) -> int:
     if args.quick:
         args.resolution = 16
     stages = [ROOT / s for s in args.stages.split(",")]
-    methods = {"adaptive": dict(until_resolved=True, allocation="adaptive"),
-               "whole-frame": dict(until_resolved=True, allocation="whole-frame")}
+    methods = {"adaptive": dict(until_resolved=True, allocation="adaptive",
+                                time_budget_s=args.time_budget),
+               "whole-frame": dict(until_resolved=True, allocation="whole-frame",
+                                   time_budget_s=args.time_budget)}
     methods.update({f"fixed {n}": dict(spp=n) for n in (int(v) for v in
                                                           args.fixed_spp.split(","))})
     table, disagreements = [], 0
@@ -130,7 +134,8 @@ def main(argv=None) -> int:
                               "seconds": seconds,
                               "wall": wall, "decided": len(verdicts), "pairs": pairs,
                               "ladder": " -> ".join(str(r["spp"]) for r in rounds)
-                              if rounds else ""})
+                              + ("" if rounds[-1]["stop"] == "decided"
+                                 else f" (stop: {rounds[-1]['stop']})") if rounds else ""})
             base = found.get("whole-frame")
             for row in table:
                 if row["stage"] != stage.stem:
