@@ -170,7 +170,7 @@ def test_pair_z_scores_with_adaptive_allocation_have_unit_spread_for_ao_and_rgb(
     """The adaptive batch (pixels weighted by where the pairs differ and the pilot is noisy,
     fresh sample streams): the same judgement as for the whole-frame reference, and the
     allocation is far from uniform (else this would test nothing new)."""
-    assert SEEDS >= 20
+    assert SEEDS >= 20, f"the adaptive calibration needs at least 20 seed pairs, not {SEEDS}"
     for counts in calibration["counts"]:
         for integrator, c in counts.items():
             assert c.max() >= 8 * c.min(), (integrator, int(c.min()), int(c.max()))
