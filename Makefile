@@ -32,13 +32,19 @@ DEMO_STAGES := stages/cornell_box.usda stages/hallway.usda stages/window_interio
 # shadow pass costs about a second a render at any resolution, 3 renders a frame. --merge puts
 # it in the same folder and report (its section has the per-frame error and flicker plot).
 DEMO_SHOT := stages/hallway_walk.usda
-DEMO_SHOT_SCORE := --frames 0:15 --backends raster,gtao,hbao,bake --preset low --no-flip \
+DEMO_SHOT_SCORE := --frames 0:15 --backends raster,gtao,hbao,bake,probes --preset low --no-flip \
+	--resolution 32x24 --spp 64
+# A moving occluder in the Cornell box over 8 frames: the lightmaps re-bake every frame, the
+# probes bake the static scene once and light the moving box, SSDO needs no bake.
+DEMO_MOVING := stages/moving_occluder.usda
+DEMO_MOVING_SCORE := --frames 0:7 --backends bake,probes,ssdo --preset low --no-flip \
 	--resolution 32x24 --spp 64
 
 # The main job: score every backend on the built-in stages and the shot, then the HTML report.
 demo: setup
 	$(GIPIPE) score $(DEMO_STAGES) --resolution 96x72 --spp 256 --out $(OUT)/demo
 	$(GIPIPE) score $(DEMO_SHOT) $(DEMO_SHOT_SCORE) --merge --out $(OUT)/demo
+	$(GIPIPE) score $(DEMO_MOVING) $(DEMO_MOVING_SCORE) --merge --out $(OUT)/demo
 	$(GIPIPE) report $(OUT)/demo
 	@echo "gipipe: report at $(OUT)/demo/report.html"
 
