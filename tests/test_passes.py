@@ -121,6 +121,9 @@ def test_the_passes_that_run_are_those_the_resolver_picks(name, scene):
         label = f"{name}/{preset} {sorted(plan.requested)}"
         assert tuple(result.timings_ms) == expected, label
         assert set(result.aovs) >= set(plan.aovs), label
+        if "frames" in settings.names():   # one shape in every backend's metadata
+            assert result.metadata["frames"] == {"timed": settings.frames,
+                                                 "warmup": getattr(settings, "warmup", 0)}, label
 
 
 @pytest.mark.parametrize("name", registered_backends(

@@ -545,3 +545,28 @@ def test_thesis_blur_on_the_sphere_method_matches_numpy():
     assert np.abs(blurred - raw).max() > 1e-3
     with pytest.raises(SettingsError, match="blur_kind"):
         get_backend("ssao").settings_for("default", blur_kind="thesis", downsampling=1)
+
+
+def test_constants_are_a_pure_function_of_settings_camera_viewport():
+    """`ssao_constants` (XeGTAO's split): the uniforms and defines ``ssao.frag.glsl`` sees,
+    from the settings, the projection and the AO target's size, without GL."""
+    from gipipe.backends.gl.ssao import SSAOSettings, ssao_constants
+
+    projection = np.arange(16, dtype=np.float64).reshape(4, 4)
+    s = SSAOSettings(depth_bias=0.1, time=2.0, samples=8, method="hemisphere", noise="hash",
+                     falloff_units="world", offscreen="clamp")
+    c = ssao_constants(s, projection, (40, 20), radius=0.5)
+    again = ssao_constants(s, projection, (40, 20), radius=0.5)
+    assert c.uniforms.keys() == again.uniforms.keys()
+    assert all(np.array_equal(c.uniforms[k], again.uniforms[k]) for k in c.uniforms)
+    assert c.uniforms["u_projection"].dtype == np.float32
+    assert np.array_equal(c.uniforms["u_projection"], projection.T)   # GLSL is column-major
+    assert c.uniforms["u_size"] == (40, 20) and c.uniforms["u_radius"] == 0.5
+    assert c.uniforms["u_depth_bias"] == pytest.approx(0.05)          # a fraction of R
+    assert c.uniforms["u_time"] == pytest.approx(0.1)                 # Unity's _Time.x = t / 20
+    assert (c.uniforms["u_falloff_world"], c.uniforms["u_offscreen_clamp"],
+            c.uniforms["u_cut_at_radius"]) == (1, 1, 1)
+    assert c.kernel.shape == (8, 3) and (c.kernel[:, 2] >= 0).all()  # hemisphere: tangent z >= 0
+    assert c.defines == {"SAMPLE_COUNT": 8, "SSAO_HEMISPHERE": True, "SSAO_HASH_NOISE": True}
+    sphere = ssao_constants(SSAOSettings(samples=8), projection, (40, 20), radius=0.5)
+    assert (sphere.kernel[:, 2] < 0).any() and not sphere.defines["SSAO_HEMISPHERE"]

@@ -514,3 +514,26 @@ def test_short_box_front_face_receives_no_direct_light():
         assert float(np.abs(direct[face]).max()) == 0.0, (name, float(direct[face].max()))
         checked.append(name)
     assert "ssdo" in checked and "reference" in checked, checked
+
+
+def test_constants_are_a_pure_function_of_settings_camera_viewport():
+    """`ssdo_constants` (XeGTAO's split): the uniforms and defines ``ssdo.frag.glsl`` sees,
+    from the settings, the projection, the AO target's size and whether the plan bounces."""
+    from gipipe.backends.gl.ssdo import SENDER_MODES, SSDOSettings, ssdo_constants
+
+    projection = np.arange(16, dtype=np.float64).reshape(4, 4)
+    s = SSDOSettings(samples=8, depth_bias=0.1, min_distance=0.2, sender="thesis")
+    c = ssdo_constants(s, projection, (40, 20), radius=0.5, bounce=True)
+    assert np.array_equal(c.uniforms["u_projection"], projection.T)
+    assert c.uniforms["u_indirect_radius"] == 0.5                     # 0 = the AO radius
+    assert c.uniforms["u_depth_bias"] == pytest.approx(0.05)          # a fraction of R
+    assert c.uniforms["u_min_distance"] == pytest.approx(0.1)         # a fraction of r_ind
+    assert c.uniforms["u_sender_mode"] == SENDER_MODES.index("thesis")
+    assert c.defines == {"SAMPLE_COUNT": 8, "SSDO_BOUNCE": True, "SSDO_SENDER_FETCH": True,
+                         "SSDO_LAYERS": 1}
+    wide = ssdo_constants(s.replace(indirect_radius=2.0, downsampling=1), projection, (20, 10),
+                          radius=0.5, bounce=False)
+    assert wide.uniforms["u_indirect_radius"] == 2.0
+    assert wide.uniforms["u_min_distance"] == pytest.approx(0.4)
+    # Downsampled, the downsample pass precomputes the senders' radiance per texel.
+    assert not wide.defines["SSDO_SENDER_FETCH"] and not wide.defines["SSDO_BOUNCE"]

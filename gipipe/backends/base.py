@@ -194,6 +194,12 @@ def warmup_setting(default: int = 1):
                    doc="untimed frames first (shader compilation, uploads)")
 
 
+def frames_metadata(settings) -> dict[str, int]:
+    """``metadata["frames"]`` of a real-time backend's result: the timed and warm-up frames
+    (`frames_setting`, `warmup_setting`), one shape for every backend."""
+    return {"timed": int(settings.frames), "warmup": int(getattr(settings, "warmup", 0))}
+
+
 def snake_case(camel: str) -> str:
     """``shadowMapSize`` -> ``shadow_map_size``."""
     return re.sub(r"(?<!^)(?=[A-Z])", "_", camel).lower()
@@ -690,8 +696,9 @@ class Backend:
     def render(self, scene, settings: Settings, plan, **options) -> RenderResult:
         """Render the effects of ``plan`` this backend produces. Done here, once for every
         backend: the plan is pruned to `effects` (nothing runs for an empty one), the AO radius
-        is resolved, and the result gets the preset's name, the units of `AOV_UNITS` and a
-        check that every AOV is finite. ``options`` go to `_render` (e.g. gtao's ``camera``).
+        is resolved, and the result gets the preset's name, ``metadata["frames"]`` (a backend
+        with a ``frames`` setting: `frames_metadata`), the units of `AOV_UNITS` and a check that
+        every AOV is finite. ``options`` go to `_render` (e.g. gtao's ``camera``).
         """
         plan = plan.restricted(self.effects)
         if not plan.aovs:
@@ -701,6 +708,8 @@ class Backend:
         result = self._render(scene, settings, plan, ao_radius=self.ao_radius(scene, settings),
                               **options)
         result.preset = self.preset_name(settings)
+        if "frames" in settings.names():   # a real-time backend's timed frames, one shape
+            result.metadata["frames"] = frames_metadata(settings)
         for aov in result.aovs.values():
             aov.unit = AOV_UNITS.get(aov.name, aov.unit)
             bad = int(np.count_nonzero(~np.isfinite(aov.data)))

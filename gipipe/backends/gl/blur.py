@@ -9,8 +9,8 @@ depth differ from the pixel's (Segovia et al. 2006). Here:
   kept when ``|dnx| + |dny| <= normal_threshold`` on the view-space normals (default 0.1; the
   thesis' 0.1 is on its stereographic-encoded normals, a looser test) and
   ``|d depth| <= depth_threshold`` (the backends pass 0.2 AO radii in world units,
-  `gipipe.backends.gl.ssao.blur_thresholds`, so the blur does not depend on the stage's scale;
-  the thesis has 0.2 world units at its radius 0.3). The kept weights are renormalised
+  `gipipe.backends.gl.screen_space.blur_thresholds`, so the blur does not depend on the
+  stage's scale; the thesis has 0.2 world units at its radius 0.3). The kept weights are renormalised
   (``blur.frag.glsl``).
 - `downsample_gbuffer`: the G-buffer at 1/2 or 1/4 resolution, one full-resolution texel per
   block (the nearest to the camera), so the AO pass itself runs at the reduced resolution
@@ -24,7 +24,7 @@ depth differ from the pixel's (Segovia et al. 2006). Here:
 - `depth_aware_upsample`: back to full resolution with bilinear weights restricted to texels
   within the blur's depth threshold (``upsample_common.glsl``; depth only, see there why), as a
   pass of its own when no composition pass follows; otherwise the composition upsamples as it
-  composes (`upsample_bindings`, `gipipe.backends.gl.ssao.composite`).
+  composes (`upsample_bindings`, `gipipe.backends.gl.screen_space.composite`).
 
 Every function draws with the shared context and returns textures owned by a `Targets` list, so
 the caller releases everything of a frame at once.
@@ -200,7 +200,8 @@ def downsample_gbuffer(targets: Targets, gbuffer, downsampling: int, lighting=No
 def upsample_bindings(source, key, gbuffer, downsampling: int, depth_threshold: float,
                       background) -> tuple[dict, dict]:
     """(textures, uniforms) that ``upsample_common.glsl`` reads, for `depth_aware_upsample` and
-    the composition pass that upsamples as it composes (`gipipe.backends.gl.ssao.composite`).
+    the composition pass that upsamples as it composes
+    (`gipipe.backends.gl.screen_space.composite`).
 
     source, key: the effect (and, unpacked, its key) at the AO resolution; the shader gathers
     2x2 of their texels at the image's edge, so they are set to clamp, not wrap (the pool's

@@ -79,8 +79,11 @@ import numpy as np
 
 from gipipe.backends.base import RenderResult, Settings, ao_radius_setting, setting
 from gipipe.backends.gl import blur as filters
-from gipipe.backends.gl.ssao import (ScreenSpaceBackend, ScreenSpaceSettings, ao_passes,
-                                     blur_and_upsample, read_outputs)
+from gipipe.backends.gl.context import load_program
+from gipipe.backends.gl.screen_space import (Frame, ScreenSpaceBackend, ScreenSpaceSettings,
+                                             ao_passes, blur_and_upsample, gbuffer_pass,
+                                             read_outputs)
+from gipipe.backends.passes import PassGraph
 
 # ---- Defaults, each with why -----------------------------------------------------------------
 # NVIDIA's D3D11 HBAO sample: 8 directions x 6 steps (NUM_DIRECTIONS, NUM_STEPS).
@@ -201,9 +204,6 @@ class HBAOBackend(ScreenSpaceBackend):
     description: ClassVar[str] = "HBAO (Bavoil, Sainz & Dimitrov 2008) on the moderngl G-buffer"
 
     def passes(self, scene, settings: HBAOSettings, plan):
-        from gipipe.backends.gl.raster import gbuffer_pass
-        from gipipe.backends.passes import PassGraph
-
         return PassGraph(self.name, [gbuffer_pass(), *ao_passes(settings)],
                          {"ao": ("ao_effect",)})
 
@@ -211,39 +211,31 @@ class HBAOBackend(ScreenSpaceBackend):
                 camera=None) -> RenderResult:
         """AO of ``scene`` through ``camera`` (default ``scene.camera``): ``settings.warmup``
         untimed frames, then ``settings.frames`` timed ones; the AOV is the last frame's."""
-        from gipipe.backends.gl.context import load_program
-        from gipipe.backends.gl.gbuffer import render_gbuffer
-
         constants = {}
 
-        def render_frame(timer, read: bool):
-            targets = filters.Targets()
-            gbuffer = render_gbuffer(scene, camera, timer=timer)
-            try:
-                position, normal = gbuffer.position, gbuffer.normal
-                if settings.downsampling:
-                    with timer("downsample"):
-                        low = filters.downsample_gbuffer(targets, gbuffer, settings.downsampling)
-                    position, normal = low.position, low.normal
-                c = hbao_constants(settings, gbuffer.projection, position.size,
-                                   orthographic=gbuffer.orthographic, radius=ao_radius)
-                constants.update(c.to_dict())
-                program = load_program(filters.VERTEX_SHADER, "hbao.frag.glsl", c.defines)
-                raw = targets.texture(position.size)
-                with timer("ao"):
-                    filters.draw(targets, program, [raw],
-                                 {"u_position": position, "u_normal": normal}, c.uniforms)
-                ao = blur_and_upsample(targets, raw, None, gbuffer, settings, ao_radius, timer,
-                                       packed=True)
-                aovs = read_outputs({"ao": (ao, 0)}, plan) if read else {}
-                return aovs, [f"hbao {settings.directions}x{settings.steps}, radius "
-                              f"{ao_radius:g} world units, angle bias {settings.angle_bias:g} "
-                              f"deg, at {c.size[0]}x{c.size[1]} (downsampling "
-                              f"{settings.downsampling}), blur {settings.blur}"]
-            finally:
-                targets.release()
-                gbuffer.release()
+        def body(frame: Frame, read: bool):
+            targets, gbuffer, timer = frame.targets, frame.gbuffer, frame.timer
+            position, normal = gbuffer.position, gbuffer.normal
+            if settings.downsampling:
+                with timer("downsample"):
+                    low = filters.downsample_gbuffer(targets, gbuffer, settings.downsampling)
+                position, normal = low.position, low.normal
+            c = hbao_constants(settings, gbuffer.projection, position.size,
+                               orthographic=gbuffer.orthographic, radius=ao_radius)
+            constants.update(c.to_dict())
+            program = load_program(filters.VERTEX_SHADER, "hbao.frag.glsl", c.defines)
+            raw = targets.texture(position.size)
+            with timer("ao"):
+                filters.draw(targets, program, [raw],
+                             {"u_position": position, "u_normal": normal}, c.uniforms)
+            ao = blur_and_upsample(targets, raw, None, gbuffer, settings, ao_radius, timer,
+                                   packed=True)
+            aovs = read_outputs({"ao": (ao, 0)}, plan) if read else {}
+            return aovs, [f"hbao {settings.directions}x{settings.steps}, radius "
+                          f"{ao_radius:g} world units, angle bias {settings.angle_bias:g} "
+                          f"deg, at {c.size[0]}x{c.size[1]} (downsampling "
+                          f"{settings.downsampling}), blur {settings.blur}"]
 
-        result = self.frames_result(settings, render_frame)
+        result = self.frames_result(scene, settings, plan, body, camera=camera)
         result.metadata["hbao"] = constants
         return result

@@ -1063,7 +1063,6 @@ class RasterBackend(Backend):
         result.metadata.update(timer.notes)
         result.metadata.update({
             "renderer": renderer_name(), "software_renderer": is_software_renderer(),
-            "frames": settings.frames, "warmup": settings.warmup,
             "resolution": [gbuffer.width, gbuffer.height],
             "lights": [l.describe() for l in scene.lights],
             "dome_ambient": [float(x) for x in dome_radiance(scene.lights)]})

@@ -62,14 +62,20 @@ its blur targets, as in ssao.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar
+
+import numpy as np
 
 from gipipe.backends.base import RenderResult, ao_radius_setting, setting
 from gipipe.backends.gl import blur as filters
-from gipipe.backends.gl.ssao import (QUALITY_PRESETS, KernelSettings, ScreenSpaceBackend,
-                                     ambient_of, blur_and_compose, frame_log, noise_texture,
-                                     projection_uniform, read_outputs, sample_kernel,
-                                     screen_space_passes, thesis_frame, thesis_passes)
+from gipipe.backends.gl.blur import ambient_of
+from gipipe.backends.gl.context import load_program
+from gipipe.backends.gl.raster import shade_direct
+from gipipe.backends.gl.screen_space import (QUALITY_PRESETS, Frame, KernelSettings,
+                                             ScreenSpaceBackend, blur_and_compose, frame_log,
+                                             noise_texture, projection_uniform, read_outputs,
+                                             sample_kernel, screen_space_passes, thesis_body,
+                                             thesis_passes)
 from gipipe.backends.passes import Pass
 from gipipe.errors import SettingsError
 
@@ -125,14 +131,59 @@ class SSDOSettings(KernelSettings):
         super().check()
 
 
-def ssdo_uniforms(settings: SSDOSettings, gbuffer, radius: float, indirect_radius: float,
-                  size) -> dict:
-    """Settings + camera + viewport -> the uniforms ``ssdo.frag.glsl`` sees."""
-    return {"u_projection": projection_uniform(gbuffer), "u_size": tuple(int(x) for x in size),
-            "u_radius": radius, "u_indirect_radius": indirect_radius,
-            "u_depth_bias": float(settings.depth_bias) * radius,
-            "u_min_distance": float(settings.min_distance) * indirect_radius,
-            "u_kernel": sample_kernel(settings.samples, settings.seed)}
+@dataclass(frozen=True, eq=False)
+class SSDOConstants:
+    """What ``ssdo.frag.glsl`` sees (uniforms and defines), derived by `ssdo_constants`: the
+    ritschel method's (the thesis method's are `gipipe.backends.gl.thesis`')."""
+
+    projection: np.ndarray         # (4, 4) clip-from-view, column-major float32 (GLSL mat4)
+    size: tuple[int, int]          # (w, h) pixels of the AO target
+    radius: float                  # R, world units
+    indirect_radius: float         # r_ind, world units
+    depth_bias: float              # world units
+    min_distance: float            # d_min of eq. 2, world units
+    kernel: np.ndarray             # (samples, 3) float32 offsets, unit radius
+    sender_mode: int               # index into SENDER_MODES (ss_sender_radiance)
+    bounce: bool                   # the plan asks for indirect light
+    sender_fetch: bool             # full resolution: the ao pass fetches L_s itself
+    layers: int
+
+    @property
+    def defines(self) -> dict[str, Any]:
+        return {"SAMPLE_COUNT": len(self.kernel), "SSDO_BOUNCE": self.bounce,
+                "SSDO_SENDER_FETCH": self.sender_fetch, "SSDO_LAYERS": self.layers}
+
+    @property
+    def uniforms(self) -> dict[str, Any]:
+        return {"u_projection": self.projection, "u_size": self.size, "u_radius": self.radius,
+                "u_indirect_radius": self.indirect_radius, "u_depth_bias": self.depth_bias,
+                "u_min_distance": self.min_distance, "u_kernel": self.kernel,
+                "u_sender_mode": self.sender_mode}
+
+
+def indirect_radius_of(settings: SSDOSettings, radius: float) -> float:
+    """r_ind in world units: ``indirect_radius``, or the AO radius where it is 0."""
+    return settings.indirect_radius if settings.indirect_radius > 0 else radius
+
+
+def ssdo_constants(settings: SSDOSettings, projection: np.ndarray, size, *, radius: float,
+                   bounce: bool) -> SSDOConstants:
+    """Settings + camera + viewport -> the constants the shader sees (no GL, no side effects).
+
+    projection: (4, 4) clip-from-view matrix of the G-buffer; size: (w, h) of the AO target in
+    pixels; radius: the AO radius in world units, as `Backend.render` resolved it; bounce: the
+    plan asks for indirect light.
+    """
+    indirect_radius = indirect_radius_of(settings, radius)
+    return SSDOConstants(
+        projection=projection_uniform(projection), size=tuple(int(x) for x in size),
+        radius=radius, indirect_radius=indirect_radius,
+        depth_bias=float(settings.depth_bias) * radius,
+        min_distance=float(settings.min_distance) * indirect_radius,
+        kernel=sample_kernel(settings.samples, settings.seed),
+        sender_mode=SENDER_MODES.index(settings.sender), bounce=bool(bounce),
+        # downsampled: the downsample pass precomputes L_s per texel
+        sender_fetch=settings.downsampling == 0, layers=int(settings.layers))
 
 
 class SSDOBackend(ScreenSpaceBackend):
@@ -171,87 +222,65 @@ class SSDOBackend(ScreenSpaceBackend):
             + (("second_layer",) if peel else ()), scene=scene)
 
     def _render(self, scene, settings: SSDOSettings, plan, *, ao_radius: float) -> RenderResult:
-        from gipipe.backends.gl.context import load_program
-        from gipipe.backends.gl.gbuffer import render_gbuffer
-
         radius = ao_radius
-        indirect_radius = settings.indirect_radius if settings.indirect_radius > 0 else radius
+        indirect_radius = indirect_radius_of(settings, radius)
         bounce = "indirect" in plan
-        run = self.schedule(scene, settings, plan)
-        want_direct = "direct" in run
         if settings.method == "thesis":
-            return self.frames_result(settings, thesis_frame(
-                scene, settings, plan, radius, indirect_radius, want_direct))
-        program = load_program(filters.VERTEX_SHADER, "ssdo.frag.glsl",
-                               {"SAMPLE_COUNT": settings.samples, "SSDO_BOUNCE": bounce,
-                                # downsampled: the downsample pass precomputes L_s per texel
-                                "SSDO_SENDER_FETCH": settings.downsampling == 0,
-                                "SSDO_LAYERS": settings.layers})
-        sender_uniforms = {"u_sender_mode": SENDER_MODES.index(settings.sender)}
+            return self.frames_result(scene, settings, plan,
+                                      thesis_body(settings, plan, radius, indirect_radius))
 
-        def render_frame(timer, read: bool):
-            targets = filters.Targets()
-            gbuffer = render_gbuffer(scene, timer=timer)
-            lighting = second = second_lighting = None
-            try:
-                if want_direct:
-                    from gipipe.backends.gl.raster import shade_direct
+        def body(frame: Frame, read: bool):
+            targets, gbuffer, lighting, timer = (frame.targets, frame.gbuffer, frame.lighting,
+                                                 frame.timer)
+            sender_mode = SENDER_MODES.index(settings.sender)
+            layer_inputs = {}
+            if settings.layers == 2:
+                with timer("peel"):
+                    second = frame.keep(render_second_layer(scene, gbuffer))
+                    # its own direct light: the senders it adds need L_s
+                    second_lighting = frame.keep(shade_direct(scene, second)) if bounce else None
+                layer_inputs = {"u_position2": second.position, "u_normal2": second.normal,
+                                "u_direct2": second_lighting.direct if bounce
+                                else targets.constant(),
+                                "u_emission2": second.emission, "u_albedo2": second.albedo,
+                                "u_ambient2": ambient_of(targets, second_lighting)}
+            position, normal = gbuffer.position, gbuffer.normal
+            sender = lighting.direct if bounce else targets.constant()
+            if settings.downsampling:
+                with timer("downsample"):
+                    low = filters.downsample_gbuffer(
+                        targets, gbuffer, settings.downsampling,
+                        lighting=lighting if bounce else None, sender_mode=sender_mode)
+                position, normal = low.position, low.normal
+                sender = low.radiance if bounce else sender
+            size = position.size
+            c = ssdo_constants(settings, gbuffer.projection, size, radius=radius, bounce=bounce)
+            program = load_program(filters.VERTEX_SHADER, "ssdo.frag.glsl", c.defines)
+            # Without the bounce the pass packs (ao, key) in one texture, as SSAO's does.
+            packed = not bounce
+            raw, key = targets.texture(size), None if packed else targets.texture(size)
+            noise = noise_texture(targets, settings)
+            with timer("ao"):
+                filters.draw(targets, program, [raw] if packed else [raw, key],
+                             {"u_position": position, "u_normal": normal, "u_noise": noise,
+                              "u_direct": sender, "u_emission": gbuffer.emission,
+                              "u_albedo": gbuffer.albedo,
+                              "u_ambient": ambient_of(targets, lighting), **layer_inputs},
+                             c.uniforms)
+            outputs, fused = blur_and_compose(targets, raw, key, gbuffer, lighting,
+                                              settings, radius, timer, plan, packed=packed,
+                                              compose="composite" in frame.schedule)
+            aovs = read_outputs(outputs, plan) if read else {}
+            log = frame_log(settings, radius, size, lighting is not None, bounce, fused)
+            if settings.layers == 2:
+                log.append("second depth layer (depth peeling) used for occlusion"
+                           + (" and senders" if bounce else ""))
+            if bounce:
+                log.append(f"indirect radius {indirect_radius:g} world units, d clamped "
+                           f"below {settings.min_distance * indirect_radius:g}")
+            return aovs, log
 
-                    lighting = shade_direct(scene, gbuffer, timer=timer)
-                layer_inputs = {}
-                if settings.layers == 2:
-                    with timer("peel"):
-                        second = render_second_layer(scene, gbuffer)
-                        if bounce:   # its own direct light: the senders it adds need L_s
-                            second_lighting = shade_direct(scene, second)
-                    layer_inputs = {"u_position2": second.position, "u_normal2": second.normal,
-                                    "u_direct2": second_lighting.direct if bounce
-                                    else targets.constant(),
-                                    "u_emission2": second.emission, "u_albedo2": second.albedo,
-                                    "u_ambient2": ambient_of(targets, second_lighting)}
-                position, normal = gbuffer.position, gbuffer.normal
-                sender = lighting.direct if bounce else targets.constant()
-                if settings.downsampling:
-                    with timer("downsample"):
-                        low = filters.downsample_gbuffer(
-                            targets, gbuffer, settings.downsampling,
-                            lighting=lighting if bounce else None,
-                            sender_mode=sender_uniforms["u_sender_mode"])
-                    position, normal = low.position, low.normal
-                    sender = low.radiance if bounce else sender
-                size = position.size
-                # Without the bounce the pass packs (ao, key) in one texture, as SSAO's does.
-                packed = not bounce
-                raw, key = targets.texture(size), None if packed else targets.texture(size)
-                noise = noise_texture(targets, settings)
-                with timer("ao"):
-                    filters.draw(targets, program, [raw] if packed else [raw, key],
-                                 {"u_position": position, "u_normal": normal, "u_noise": noise,
-                                  "u_direct": sender, "u_emission": gbuffer.emission,
-                                  "u_albedo": gbuffer.albedo,
-                                  "u_ambient": ambient_of(targets, lighting), **layer_inputs},
-                                 {**ssdo_uniforms(settings, gbuffer, radius, indirect_radius,
-                                                  size), **sender_uniforms})
-                outputs, fused = blur_and_compose(targets, raw, key, gbuffer, lighting,
-                                                  settings, radius, timer, plan, packed=packed,
-                                                  compose="composite" in run)
-                aovs = read_outputs(outputs, plan) if read else {}
-                log = frame_log(settings, radius, size, lighting is not None, bounce, fused)
-                if settings.layers == 2:
-                    log.append("second depth layer (depth peeling) used for occlusion"
-                               + (" and senders" if bounce else ""))
-                if bounce:
-                    log.append(f"indirect radius {indirect_radius:g} world units, d clamped "
-                               f"below {settings.min_distance * indirect_radius:g}")
-                return aovs, log
-            finally:
-                targets.release()
-                for layer in (lighting, second_lighting, second):
-                    if layer is not None:
-                        layer.release()
-                gbuffer.release()
-
-        return self.frames_result(settings, render_frame)
+        return self.frames_result(scene, settings, plan, body)
 
 
 # Depth peeling must reject the first layer's own fragments, rasterised again bit for bit the

@@ -182,7 +182,7 @@ def thesis_composite(targets, gbuffer, lighting, effect, settings, ssdo: bool) -
 
 
 def thesis_outputs(textures: dict, gbuffer, ssdo: bool, lit: bool) -> dict:
-    """{AOV: (texture, channels)} for `gipipe.backends.gl.ssao.read_outputs`; the radiance
+    """{AOV: (texture, channels)} for `gipipe.backends.gl.screen_space.read_outputs`; the radiance
     AOVs only when the composition had the raster pass' light (``lit``)."""
     outputs = {"emission": (gbuffer.emission, slice(0, 3)), "ao": (textures["ao"], 0)}
     if lit:

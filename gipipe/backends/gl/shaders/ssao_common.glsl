@@ -31,7 +31,7 @@ bool ss_project(vec3 p, out ivec2 texel) {
 
 // The random vector of a pixel: the noise tile repeats over the image, mirrored about its
 // vertical centre line (column x and column width-1-x read the same texel, with x negated).
-// With a kernel made of mirror pairs (gipipe.backends.gl.ssao.sample_kernel) this makes a
+// With a kernel made of mirror pairs (gipipe.backends.gl.screen_space.sample_kernel) this makes a
 // left-right symmetric scene give a left-right symmetric AO image, at odd and even widths.
 vec3 ss_noise(ivec2 pixel) {
     int size = textureSize(u_noise, 0).x;
