@@ -7,7 +7,7 @@ samples; the method GTAO (`gipipe.backends.gl.gtao`) refines. In XeGTAO's split
 `HBAOConstants` struct the shader sees, and one pure function, `hbao_constants`, deriving the
 second from the first plus the camera and viewport. The
 algorithm is ``shaders/hbao.frag.glsl``; the blur and half-resolution upsample are the SSAO
-backends' (``blur.py``).
+backends' (``blur.py``, `gipipe.backends.gl.screen_space`).
 
 Per pixel (the paper): the zenith is the view vector V; ``directions`` (N_d) screen directions
 over the full circle, the set rotated per pixel by a random angle; along each, ``steps`` (N_s)
@@ -215,11 +215,7 @@ class HBAOBackend(ScreenSpaceBackend):
 
         def body(frame: Frame, read: bool):
             targets, gbuffer, timer = frame.targets, frame.gbuffer, frame.timer
-            position, normal = gbuffer.position, gbuffer.normal
-            if settings.downsampling:
-                with timer("downsample"):
-                    low = filters.downsample_gbuffer(targets, gbuffer, settings.downsampling)
-                position, normal = low.position, low.normal
+            position, normal = frame.geometry(settings.downsampling)
             c = hbao_constants(settings, gbuffer.projection, position.size,
                                orthographic=gbuffer.orthographic, radius=ao_radius)
             constants.update(c.to_dict())

@@ -192,6 +192,15 @@ class Frame:
         self.kept.append(resource)
         return resource
 
+    def geometry(self, downsampling: int):
+        """(position, normal) textures the AO pass reads: the G-buffer's, or with
+        ``downsampling`` > 0 the downsample pass' (timed as ``downsample``)."""
+        if not downsampling:
+            return self.gbuffer.position, self.gbuffer.normal
+        with self.timer("downsample"):
+            low = filters.downsample_gbuffer(self.targets, self.gbuffer, downsampling)
+        return low.position, low.normal
+
     def release(self) -> None:
         self.targets.release()
         if self.lighting is not None:

@@ -42,7 +42,10 @@ is what gipipe is for.
 
 Settings: `SSAOSettings` (stage attributes ``gipipe:ssao:<camelCaseName>`` override presets),
 each field declared once with its unit, range and meaning; docs/settings.md is the table,
-generated from the declarations.
+generated from the declarations. What the shader sees is `SSAOConstants`, derived from them by
+one pure function, `ssao_constants` (XeGTAO's split, docs/contributing.md). The plumbing SSAO
+shares with SSDO and HBAO (kernel, noise, blur, composite, the frame skeleton) is
+`gipipe.backends.gl.screen_space`.
 """
 from __future__ import annotations
 
@@ -195,11 +198,7 @@ class SSAOBackend(ScreenSpaceBackend):
 
         def body(frame: Frame, read: bool):
             targets, gbuffer, timer = frame.targets, frame.gbuffer, frame.timer
-            position, normal = gbuffer.position, gbuffer.normal
-            if settings.downsampling:
-                with timer("downsample"):
-                    low = filters.downsample_gbuffer(targets, gbuffer, settings.downsampling)
-                position, normal = low.position, low.normal
+            position, normal = frame.geometry(settings.downsampling)
             size = position.size
             c = ssao_constants(settings, gbuffer.projection, size, radius=radius)
             program = load_program(filters.VERTEX_SHADER, "ssao.frag.glsl", c.defines)

@@ -55,7 +55,9 @@ between the two layers (when the second is a back face, i.e. closes an object), 
 first layer faces away from P the second one is the sender. Full resolution only.
 
 Settings: `SSDOSettings` (stage attributes ``gipipe:ssdo:<camelCaseName>``), each field declared
-once with its unit, range and meaning; docs/settings.md is the table, generated from them.
+once with its unit, range and meaning; docs/settings.md is the table, generated from them. What
+the ritschel method's shader sees is `SSDOConstants`, derived by one pure function,
+`ssdo_constants` (XeGTAO's split, docs/contributing.md).
 With the thesis method ``blur`` is its tap stride and ``downsampling`` (0..4) the reduction of
 its blur targets, as in ssao.
 """
