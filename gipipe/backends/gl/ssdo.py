@@ -71,7 +71,10 @@ import numpy as np
 from gipipe.backends.base import RenderResult, ao_radius_setting, setting
 from gipipe.backends.gl import blur as filters
 from gipipe.backends.gl.blur import ambient_of
-from gipipe.backends.gl.context import load_program
+from gipipe.backends.gl.context import bind_textures, get_context, load_program
+from gipipe.backends.gl.gbuffer import (GBUFFER_TARGETS, GBuffer, cutout_samplers,
+                                        gbuffer_textures, geometry_program, scene_geometry,
+                                        set_draw_material)
 from gipipe.backends.gl.raster import shade_direct
 from gipipe.backends.gl.screen_space import (QUALITY_PRESETS, Frame, KernelSettings,
                                              ScreenSpaceBackend, blur_and_compose, frame_log,
@@ -297,12 +300,7 @@ def render_second_layer(scene, gbuffer):
     The same geometry, matrices and depth mapping as `gbuffer.render_gbuffer`; every fragment not
     behind the first layer is discarded, so the depth test keeps the nearest surface behind it.
     """
-    import moderngl
-
-    from gipipe.backends.gl.context import bind_textures, get_context
-    from gipipe.backends.gl.gbuffer import (GBUFFER_TARGETS, GBuffer, cutout_samplers,
-                                            gbuffer_textures, geometry_program, scene_geometry,
-                                            set_draw_material)
+    import moderngl   # the GL binding: imported where a frame is drawn (an optional dependency)
 
     ctx = get_context()
     geometry = scene_geometry(scene)
