@@ -41,7 +41,7 @@ DEFAULT_SEED = 20260101
 
 
 # --------------------------------------------------------------------------------------------
-# Kernel and noise (shared with ssdo.py)
+# Kernel and noise of SSAO and SSDO
 # --------------------------------------------------------------------------------------------
 
 def sample_kernel(count: int, seed: int, hemisphere: bool = False) -> np.ndarray:
@@ -167,9 +167,8 @@ QUALITY_PRESETS = {
 }
 
 
-
 # --------------------------------------------------------------------------------------------
-# The part of a screen-space backend SSAO, SSDO and HBAO share
+# The frame skeleton
 # --------------------------------------------------------------------------------------------
 
 @dataclass
@@ -250,6 +249,10 @@ class ScreenSpaceBackend(Backend):
         result.log.extend(log)
         return result
 
+
+# --------------------------------------------------------------------------------------------
+# Pass declarations and the passes after the AO pass
+# --------------------------------------------------------------------------------------------
 
 def ao_passes(settings, ao_reads=(), downsample_reads=(), fused: bool = False) -> list:
     """The AO chain of SSAO, SSDO and HBAO, declared (`gipipe.backends.passes`): [downsample]
