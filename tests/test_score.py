@@ -439,7 +439,8 @@ def test_pareto_plot_shows_a_bake_beside_its_per_frame_cost(tmp_path):
 
     from gipipe.sweep import PLOT_METRICS, duration_text, pareto_figure, pareto_points
 
-    backends = registered_backends(lambda b: "low" in b.presets)
+    # wall_foot asks for AO: the backends with a low preset that produce it.
+    backends = registered_backends(lambda b: "low" in b.presets and "ao" in b.effects)
     code = main(["score", str(STAGES / "wall_foot.usda"), "--backends", ",".join(backends),
                  "--preset", "low", "--resolution", "16x16", "--spp", "4", "--no-flip",
                  "--out", str(tmp_path)])
