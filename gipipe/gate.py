@@ -53,6 +53,7 @@ from pathlib import Path
 import numpy as np
 
 from gipipe.errors import GipipeError
+from gipipe.io.aovs import is_variance_layer, variance_layer
 
 # One line, so that a CI log that ran the retired command says what to run instead.
 CSV_GATE_RETIRED = (
@@ -123,7 +124,7 @@ def gate_images(test_path, reference_path, method: str) -> list[tuple[str, "obje
         ref, _ = read_layers(reference_path)
     except OSError as exc:
         raise GipipeError(str(exc)) from None
-    shared = [name for name in test if name in ref and not name.endswith("_var")]
+    shared = [name for name in test if name in ref and not is_variance_layer(name)]
     if not shared:
         raise GipipeError(f"{test_path} and {reference_path} share no image layer")
     results = []
@@ -131,8 +132,8 @@ def gate_images(test_path, reference_path, method: str) -> list[tuple[str, "obje
         if method == "blender":
             result = metrics.blender_gate(test[name], ref[name])
         else:
-            result = metrics.mitsuba_gate(test[name], ref[name], test.get(f"{name}_var"),
-                                          ref.get(f"{name}_var"))
+            result = metrics.mitsuba_gate(test[name], ref[name], test.get(variance_layer(name)),
+                                          ref.get(variance_layer(name)))
         results.append((name, result))
     return results
 
@@ -319,7 +320,7 @@ def write_folder_baseline(out, baseline, reference_preset: str = "default") -> P
         folder = staging / safe_name(stage)
         reference = load_reference(out, stage, reference_preset)
         layers = dict(reference.images)
-        layers.update({f"{k}_var": v for k, v in reference.variances.items()})
+        layers.update({variance_layer(k): v for k, v in reference.variances.items()})
         write_layers(folder / REFERENCE_FILE, layers, {"gipipe:settings": reference.settings_json})
         for backend, preset in pairs:
             render = read_result(output_dir(out, stage, backend, preset))
@@ -382,7 +383,7 @@ def gate_folder(out, baseline, rules: ImageRules | None = None) -> GateReport:
                     f"{_size(old_ref[aov])}, the run's {_size(image)}: score at the baseline's "
                     "--resolution, or write a new baseline with --update")
             result = M.compare_estimates(image, old_ref[aov], reference.variances.get(aov),
-                                         old_ref.get(f"{aov}_var"), *samples)
+                                         old_ref.get(variance_layer(aov)), *samples)
             findings.append(Finding(key + ("outlier_fraction",), "pass"
                                     if result.outlier_fraction <= REFERENCE_OUTLIER_FRACTION
                                     else "regression", None, result.outlier_fraction,

@@ -3,9 +3,10 @@
 `render_scene` returns a `RenderResult`; `write_result` is the one writer of an output folder
 (``gipipe render`` and ``gipipe score`` alike) and `read_result` reads one back:
 
-    DIR/<stage>/<backend>/<preset>/aovs.exr      layers <aov>.R/G/B or <aov>.Y, <aov>_var.*;
+    DIR/<stage>/<backend>/<preset>/aovs.exr      layers <aov>.R/G/B or <aov>.Y, <aov>_var.*
+                                                 (`gipipe.io.aovs`);
                                                  gipipe:* metadata (backend, preset, settings, ...)
-    DIR/<stage>/<backend>/<preset>/timings.json  `TIMINGS_SCHEMA` (docs/scoring.md)
+    DIR/<stage>/<backend>/<preset>/timings.json  `gipipe.io.timings` (docs/scoring.md)
     DIR/<stage>/<backend>/<preset>/<aov>.png     previews (`gipipe.io.outputs.write_previews`)
     DIR/<stage>/warnings.json                    the scene's warnings, also printed once
                                                  (`gipipe.io.scene_warnings`)
@@ -26,8 +27,11 @@ from gipipe import __version__
 from gipipe.backends.base import AOV, RenderResult
 from gipipe.backends.registry import available_backends, get_backend
 from gipipe.errors import StageError
+from gipipe.io.aovs import FILE as AOVS_FILE
+from gipipe.io.aovs import is_variance_layer, variance_layer
 from gipipe.io.atomic import write_json
 from gipipe.io.outputs import output_dir, safe_name, write_previews
+from gipipe.io.timings import read_timings, write_timings
 from gipipe.io.scene_warnings import warning_lines, write_warnings
 from gipipe.scene import Scene, load_stage
 
@@ -156,9 +160,6 @@ def _render_frame(stage, backend_name: str, out, preset: str, resolution, camera
 # The output folder: one writer, one reader
 # --------------------------------------------------------------------------------------------
 
-TIMINGS_SCHEMA = 1   # timings.json's "schema" (docs/scoring.md, "timings.json")
-
-
 def write_result(result: RenderResult, out: str | Path, stage: str, backend: str | None = None,
                  preset: str | None = None, frame: str | None = None) -> Path:
     """Write ``result`` into ``DIR/<stage>/<backend>/<preset>/`` (the module doc; a shot's
@@ -171,7 +172,7 @@ def write_result(result: RenderResult, out: str | Path, stage: str, backend: str
     for name, aov in result.aovs.items():
         layers[name] = aov.data
         if aov.variance is not None:
-            layers[f"{name}_var"] = aov.variance
+            layers[variance_layer(name)] = aov.variance
     metadata = {"gipipe:backend": backend, "gipipe:preset": preset,
                 "gipipe:settings": result.settings_json, "gipipe:version": __version__,
                 "gipipe:clock": result.clock}
@@ -181,11 +182,11 @@ def write_result(result: RenderResult, out: str | Path, stage: str, backend: str
         metadata[f"gipipe:{key}"] = value if isinstance(value, str) else json.dumps(value)
     from gipipe.io.exr import write_layers
 
-    write_layers(folder / "aovs.exr", layers, metadata)
+    write_layers(folder / AOVS_FILE, layers, metadata)
     shared = {"shadow_maps": result.metadata["shadow_maps"]} \
         if "shadow_maps" in result.metadata else {}   # lights whose maps were rendered / reused
-    write_json(folder / "timings.json", {
-        "schema": TIMINGS_SCHEMA, "clock": result.clock, "passes_ms": result.timings_ms,
+    write_timings(folder, {
+        "clock": result.clock, "passes_ms": result.timings_ms,
         "total_ms": None if result.cached else result.time_ms, "cached": result.cached,
         **shared, "log": result.log, "non_finite": result.non_finite(),
         # What the view keeps resident from its precomputation (probes x bytes), when it has one.
@@ -215,8 +216,8 @@ def read_result(folder: str | Path) -> RenderResult:
     from gipipe.io.exr import read_layers
 
     folder = Path(folder)
-    layers, meta = read_layers(folder / "aovs.exr")
-    timings = json.loads((folder / "timings.json").read_text())
+    layers, meta = read_layers(folder / AOVS_FILE)
+    timings = read_timings(folder)
     result = RenderResult(meta.get("gipipe:backend", ""), meta.get("gipipe:preset", ""),
                           StoredSettings(json.loads(meta.get("gipipe:settings", "{}"))),
                           timings_ms=dict(timings.get("passes_ms", {})),
@@ -226,8 +227,8 @@ def read_result(folder: str | Path) -> RenderResult:
     # Contiguous copies: reductions over them then sum in the same order as over a live
     # render's arrays, so a resumed run writes bit-identical statistics.
     for name, data in layers.items():
-        if not name.endswith("_var"):
-            variance = layers.get(f"{name}_var")
+        if not is_variance_layer(name):
+            variance = layers.get(variance_layer(name))
             result.aovs[name] = AOV(name, np.ascontiguousarray(data), "", None if variance is None
                                     else np.ascontiguousarray(variance))
     stored = timings.get("non_finite", {})

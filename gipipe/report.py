@@ -43,7 +43,6 @@ the score has it, else ``all``.
 from __future__ import annotations
 
 import base64
-import csv
 import json
 import math
 import zlib
@@ -53,9 +52,14 @@ from pathlib import Path
 import numpy as np
 
 from gipipe.errors import GipipeError
+from gipipe.io.aovs import FILE as AOVS_FILE
 from gipipe.io.atomic import write_text
-from gipipe.io.csv import read_metrics
+from gipipe.io.csv import FRAME_AGGREGATES, SHOT_FRAME, read_metrics
 from gipipe.io.outputs import NOISE_BACKEND, REFERENCE, output_dir, safe_name
+from gipipe.io.pareto import FILE as PARETO_FILE
+from gipipe.io.pareto import pareto_points, read_pareto
+from gipipe.io.rankings import FILE as RANKINGS_FILE
+from gipipe.io.rankings import read_rankings
 
 AOV_ORDER = ("ao", "direct", "indirect", "emission", "beauty")
 # Columns of the ranking tables, in this order, when metrics.csv has them (all-pixel region).
@@ -67,9 +71,6 @@ FLOAT16_MAX = 65504.0
 ASSETS = ("report.js", "report.css")
 # Layers of score's errors_<aov>.exr the viewer shows, and the name it shows them by.
 ERROR_LAYERS = {"error_abs": "error", "flip": "flip"}
-# The rankings.csv columns the report reads (docs/scoring.md has the whole schema).
-RANKING_COLUMNS = ("stage", "aov", "region", "a", "a_preset", "b", "b_preset", "mse_a", "mse_b",
-                   "z", "verdict")
 
 
 def _finite_or_none(value):
@@ -108,10 +109,8 @@ def build_report(folder: str | Path) -> Path:
 
 def report_data(root: Path, rows: list[dict]) -> dict:
     """Everything the page shows, as plain JSON types; writes the image side files it names."""
-    from gipipe.sweep import pareto_points
-
-    rankings = read_rankings(root / "rankings.csv")
-    pareto = _read_pareto(root / "pareto.csv") or pareto_points(rows)
+    rankings = read_rankings(root / RANKINGS_FILE)
+    pareto = read_pareto(root / PARETO_FILE) or pareto_points(rows)
     stages = []
     for stage in sorted({r["stage"] for r in rows}):
         stage_rows = [r for r in rows if r["stage"] == stage]
@@ -121,7 +120,7 @@ def report_data(root: Path, rows: list[dict]) -> dict:
     plots = sorted(p.relative_to(root).as_posix() for p in (root / "plots").glob("*.svg")) \
         if (root / "plots").is_dir() else []
     return {"folder": root.resolve().name, "rows": len(rows), "stages": stages,
-            "rank_source": "rankings.csv" if rankings["rows"] else "metrics.csv",
+            "rank_source": RANKINGS_FILE if rankings["rows"] else "metrics.csv",
             "sweep_plots": plots,
             "magma": _magma_lut()}
 
@@ -132,71 +131,6 @@ def _magma_lut() -> list[int]:
 
     rgb = colormaps["magma"](np.linspace(0.0, 1.0, 256))[:, :3]
     return [int(v) for v in np.round(rgb * 255).astype(int).ravel()]
-
-
-def read_rankings(path: Path) -> dict:
-    """``rankings.csv`` as {columns, rows} with numbers parsed; empty when the file is absent."""
-    if not path.exists():
-        return {"columns": [], "rows": []}
-    try:
-        with open(path, newline="") as handle:
-            reader = csv.DictReader(handle)
-            columns = list(reader.fieldnames or [])
-            # Names stay text (a stage may be called "2"); the other cells are numbers or flags.
-            names = ("stage", "aov", "region", "a", "a_preset", "b", "b_preset", "verdict",
-                     "frame")
-            rows = [{k: v if k in names else _number(v) for k, v in raw.items()}
-                    for raw in reader]
-    except (OSError, UnicodeDecodeError, csv.Error) as exc:
-        raise GipipeError(f"{path}: cannot read: {exc}") from None
-    missing = [c for c in RANKING_COLUMNS if c not in columns]
-    if missing:
-        raise GipipeError(f"{path}: missing column(s) {', '.join(missing)}")
-    for line, row in enumerate(rows, start=2):
-        for column in ("mse_a", "mse_b", "z"):
-            if not isinstance(row[column], (int, float)) or isinstance(row[column], bool):
-                raise GipipeError(f"{path}:{line}: {column}={row[column]!r} is not a number")
-    return {"columns": columns, "rows": rows}
-
-
-def _number(text):
-    if text is None:
-        return None
-    try:
-        value = float(text)
-    except ValueError:
-        return {"true": True, "false": False}.get(text, text)
-    if not math.isfinite(value):
-        return text
-    return int(value) if value.is_integer() and "." not in text and "e" not in text else value
-
-
-def _read_pareto(path: Path) -> list[dict]:
-    """sweep's pareto.csv (`gipipe.sweep.PARETO_COLUMNS`); empty when the file is absent."""
-    from gipipe.sweep import PARETO_REQUIRED
-
-    if not path.exists():
-        return []
-    try:
-        with open(path, newline="") as handle:
-            reader = csv.DictReader(handle)
-            missing = [c for c in PARETO_REQUIRED if c not in (reader.fieldnames or [])]
-            if missing:
-                raise GipipeError(f"{path}: missing column(s) {', '.join(missing)}")
-            points = []
-            for line, p in enumerate(reader, start=2):
-                try:
-                    flicker, bake_ms = p.get("flicker") or None, p.get("bake_ms") or None
-                    points.append({**p, "time_ms": float(p["time_ms"]),
-                                   "error": float(p["error"]), "on_front": p["on_front"] == "true",
-                                   "flicker": None if flicker is None else float(flicker),
-                                   "bake_ms": None if bake_ms is None else float(bake_ms)})
-                except (TypeError, ValueError):
-                    raise GipipeError(f"{path}:{line}: time_ms/error/flicker/bake_ms is not a "
-                                      f"number") from None
-    except (OSError, UnicodeDecodeError, csv.Error) as exc:
-        raise GipipeError(f"{path}: cannot read: {exc}") from None
-    return points
 
 
 def _stage_data(root: Path, stage: str, rows: list[dict], pareto: list[dict],
@@ -235,11 +169,11 @@ def _stage_data(root: Path, stage: str, rows: list[dict], pareto: list[dict],
         noise[aov] = _finite_or_none(stderr)
     reference = output_dir(root, stage, REFERENCE, "default", image_frame)
     reference_settings = {}
-    if (reference / "aovs.exr").exists():
+    if (reference / AOVS_FILE).exists():
         from gipipe.io.exr import read_layers
 
         try:
-            _, meta = read_layers(reference / "aovs.exr")
+            _, meta = read_layers(reference / AOVS_FILE)
         except OSError as exc:
             raise GipipeError(str(exc)) from None
         try:
@@ -277,10 +211,7 @@ SHOT_ERROR_METRICS = ("mse_debiased", "mse")   # the per-frame plot's error, fir
 
 def shot_frames(rows: list[dict]) -> list[str]:
     """The frame labels of a stage's rows, in time order (empty when it is not a shot)."""
-    from gipipe.shot import AGGREGATES
-    from gipipe.temporal import SHOT_FRAME
-
-    labels = {r.get("frame") for r in rows} - {None, "", SHOT_FRAME, *AGGREGATES}
+    labels = {r.get("frame") for r in rows} - {None, "", SHOT_FRAME, *FRAME_AGGREGATES}
     return sorted(labels, key=_frame_time)
 
 
@@ -457,7 +388,7 @@ def _write_side_files(root: Path, stage: str, aovs: list[str], runs,
         target = root / "report" / "img" / safe_name(stage) / safe_name(backend) / \
             safe_name(preset)
         label = f"{backend}/{preset}"
-        sources = [(folder / "aovs.exr", aov, aov, f"{aov}.js") for aov in aovs]
+        sources = [(folder / AOVS_FILE, aov, aov, f"{aov}.js") for aov in aovs]
         for aov in aovs:
             sources += [(folder / f"errors_{aov}.exr", layer, aov, f"{kind}_{aov}.js")
                         for layer, kind in ERROR_LAYERS.items()]

@@ -67,8 +67,12 @@ from gipipe import allocation as A
 from gipipe import metrics as M
 from gipipe.backends.base import RenderResult
 from gipipe.errors import BackendUnavailable, GipipeError, StageError
+from gipipe.io.aovs import FILE as AOVS_FILE
 from gipipe.io.csv import write_metrics
 from gipipe.io.outputs import NOISE_BACKEND, REFERENCE, output_dir, safe_name, write_png
+from gipipe.io.pareto import spp_label
+from gipipe.io.rankings import FILE as RANKINGS_FILE
+from gipipe.io.rankings import read_rankings, write_rankings
 from gipipe.jobs import (JOBS_DIR, Batch, JobId, job_key, job_lock, read_record, run_local,
                          write_record)
 from gipipe.render import read_result, render_scene, write_result
@@ -922,7 +926,7 @@ class StageJobs:
         from gipipe.backends.registry import get_backend
 
         jobs = [JobId(self.name, NOISE_BACKEND, self.options.reference_preset, self.frame)]
-        jobs += [JobId(self.name, REFERENCE, f"spp{n}", self.frame, spp=n)
+        jobs += [JobId(self.name, REFERENCE, spp_label(n), self.frame, spp=n)
                  for n in self.options.reference_spps]
         # A named backend that cannot be scored is refused before any render (`check_requests`);
         # here it is only met on a Dask worker, or left out with --skip-unavailable.
@@ -1122,9 +1126,6 @@ def rank_pairs(stage: str, renders: dict[tuple[str, str], RenderResult],
 
 
 RANKINGS_SCHEMA = 2   # 2 adds ``frame`` (a shot's frame label; empty for a single frame)
-RANKINGS_COLUMNS = ("schema", "stage", "aov", "region", "a", "a_preset", "b", "b_preset", "mse_a",
-                    "mse_b", "delta", "se", "z", "z_threshold", "verdict", "split_z",
-                    "heavy_tailed", "reference_spp", "equivalent", "frame")
 RANKING_ALPHA = 0.01   # family-wise level of the verdicts, over every row of rankings.csv
 
 
@@ -1137,30 +1138,6 @@ def decide_rankings(rows: list[dict], alpha: float = RANKING_ALPHA) -> list[dict
         tolerance = EQUIVALENCE_REL * max(abs(row["mse_a"]), abs(row["mse_b"])) + EQUIVALENCE_ABS
         row["equivalent"] = bool(abs(row["delta"]) + 2.0 * row["se"] < tolerance)
     return rows
-
-
-def write_rankings(path: Path, rows: list[dict]) -> Path:
-    """rankings.csv (docs/scoring.md), atomically; floats as ``repr``, sorted by pair."""
-    import csv
-    import io
-
-    from gipipe.io.atomic import write_text
-
-    def cell(value):
-        if value is None:
-            return ""
-        if isinstance(value, bool):
-            return "true" if value else "false"
-        return repr(float(value)) if isinstance(value, float) else str(value)
-
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(RANKINGS_COLUMNS)
-    order = ("stage", "frame", "aov", "region", "a", "a_preset", "b", "b_preset")
-    for row in sorted(rows, key=lambda r: tuple(r.get(k) or "" for k in order)):
-        writer.writerow([cell(row.get(c)) for c in RANKINGS_COLUMNS])
-    write_text(path, buffer.getvalue())
-    return Path(path)
 
 
 def regions_file(out: Path, stage: str, frame: str | None = None) -> Path:
@@ -1188,7 +1165,7 @@ def load_reference(out: Path, stage: str, preset: str, frame: str | None = None)
     was not scored."""
     folders = [output_dir(out, stage, b, preset, frame) for b in (REFERENCE, NOISE_BACKEND)]
     first = read_result(folders[0])
-    if not (folders[1] / "aovs.exr").exists():
+    if not (folders[1] / AOVS_FILE).exists():
         return first
     return RenderResult.mean_of(first, read_result(folders[1]))
 
@@ -1325,7 +1302,7 @@ def run_score(stages, options: ScoreOptions, console=None) -> ScoreSummary:
         csv_path = write_metrics(out / "metrics.csv", all_rows)
         if not options.until_resolved:
             decide_rankings(rankings)
-        rankings_csv = write_rankings(out / "rankings.csv", rankings)
+        rankings_csv = write_rankings(out / RANKINGS_FILE, rankings)
     # a job failing in every --until-resolved round is one line
     return ScoreSummary(csv_path, all_rows, list(dict.fromkeys(batch.failures)),
                         unresolved_pairs(all_rows), batch.ran, batch.skipped,
@@ -1359,12 +1336,11 @@ def previous_rows(out: Path) -> tuple[list[dict], list[dict]]:
     again with the batch's (`decide_rankings` is family-wise over the file). A malformed file
     raises `GipipeError` (one line naming it)."""
     from gipipe.io.csv import read_metrics
-    from gipipe.report import read_rankings
 
     path = out / "metrics.csv"
     rows = read_metrics(path) if path.exists() else []
     rankings = [{k: (None if v == "" else v) for k, v in r.items()}
-                for r in read_rankings(out / "rankings.csv")["rows"]]
+                for r in read_rankings(out / RANKINGS_FILE)["rows"]]
     return rows, rankings
 
 
@@ -1447,7 +1423,7 @@ def _frame_reference(out: Path, name: str, label: str, options: ScoreOptions,
     one where its rows say ``diffuse`` and the frame has one (module doc, Materials)."""
     diffuse = f"{options.reference_preset}-diffuse"
     if materials == "diffuse" and (output_dir(out, name, REFERENCE, diffuse, label)
-                                   / "aovs.exr").exists():
+                                   / AOVS_FILE).exists():
         return load_reference(out, name, diffuse, label)
     return load_reference(out, name, options.reference_preset, label)
 

@@ -27,6 +27,7 @@ from typing import NamedTuple
 import numpy as np
 
 from gipipe.errors import GipipeError, StageError
+from gipipe.io.csv import FRAME_AGGREGATES
 
 log = logging.getLogger("gipipe")
 
@@ -296,7 +297,7 @@ def stage_shot(path: str | Path, frames: str | None = None) -> Shot | None:
     return Shot(tuple(start + i for i in range(count)), "time range")
 
 
-AGGREGATES = ("mean", "worst")   # the frame column of a shot's aggregate rows
+AGGREGATES = FRAME_AGGREGATES   # the frame column of a shot's aggregate rows
 
 
 def shot_aggregates(rows: list[dict]) -> list[dict]:

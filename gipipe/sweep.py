@@ -25,8 +25,6 @@ one-off ``bake_ms`` is not in it).
 """
 from __future__ import annotations
 
-import csv
-import io
 import logging
 import math
 from dataclasses import dataclass
@@ -34,19 +32,15 @@ from pathlib import Path
 
 import numpy as np
 
-from gipipe.io.atomic import atomic_path, write_text
-from gipipe.io.outputs import NOISE_BACKEND, REFERENCE, safe_name
+from gipipe.io.atomic import atomic_path
+from gipipe.io.outputs import REFERENCE, safe_name
+from gipipe.io.pareto import FILE as PARETO_FILE
+from gipipe.io.pareto import parse_spp, pareto_points, write_pareto
 from gipipe.score import ScoreOptions, ScoreSummary, run_score
 
 log = logging.getLogger("gipipe")
 
-PARETO_COLUMNS = ("stage", "backend", "preset", "aov", "metric", "time_ms", "error", "on_front",
-                  "flicker", "bake_ms")
-# A pareto.csv written before shots has no flicker, one written before bakes were plotted no
-# bake_ms.
-PARETO_REQUIRED = PARETO_COLUMNS[:-2]
-# Metrics the front is computed for (lower is better); the plots show PLOT_METRICS.
-PARETO_METRICS = ("mse", "rmse", "relmse", "smape", "flip_ldr", "flip_hdr")
+# Metrics the plots show (the front is computed for `PARETO_METRICS`).
 PLOT_METRICS = ("relmse", "flip_ldr", "flip_hdr")
 SQUARED_ERRORS = frozenset({"mse", "relmse"})  # Monte Carlo: error ~ 1/spp (others ~ 1/sqrt)
 FLICKER_MARKER_AREA = 400.0   # points^2 of the marker of a plot's most flickering run
@@ -66,67 +60,6 @@ def reference_spp_ladder(spp: int) -> tuple[int, ...]:
         ladder.append(n)
         n *= 4
     return tuple(ladder)
-
-
-def pareto_points(rows: list[dict]) -> list[dict]:
-    """pareto.csv rows from metrics rows (region ``all``), with ``on_front`` set. A shot
-    gives one point per run: the mean over its frames (rows with frame ``mean``), with
-    ``flicker`` = the whole shot's flicker of that AOV (`gipipe.temporal.SHOT_FRAME` row; None
-    where the shot has none: the reference). A single frame's ``flicker`` is None."""
-    from gipipe.temporal import FLICKER_REGION, SHOT_FRAME
-
-    flicker = {(r["stage"], r["backend"], r["preset"], r["aov"]): r["value"] for r in rows
-               if r.get("frame") == SHOT_FRAME and r["metric"] == "flicker"
-               and r["region"] == FLICKER_REGION}
-    points = []
-    for r in rows:
-        if r["region"] != "all" or r["metric"] not in PARETO_METRICS:
-            continue
-        if r.get("frame") not in (None, "", "mean"):
-            continue
-        time_ms = r.get("time_ms")
-        if time_ms is None or not math.isfinite(time_ms) or time_ms <= 0:
-            continue
-        backend, preset = r["backend"], r["preset"]
-        if backend == NOISE_BACKEND:  # the reference at its full spp against itself
-            backend, preset = REFERENCE, f"spp{r['reference_spp']}"
-        shot_flicker = flicker.get((r["stage"], r["backend"], r["preset"], r["aov"])) \
-            if r.get("frame") == "mean" else None
-        bake_ms = r.get("bake_ms")
-        points.append({"stage": r["stage"], "backend": backend, "preset": preset,
-                       "aov": r["aov"], "metric": r["metric"], "time_ms": float(time_ms),
-                       "error": float(r["value"]), "on_front": False,
-                       "flicker": None if shot_flicker is None else float(shot_flicker),
-                       "bake_ms": float(bake_ms) if bake_ms and math.isfinite(bake_ms) and
-                       bake_ms > 0 else None})
-    groups: dict[tuple, list[dict]] = {}
-    for p in points:
-        groups.setdefault((p["stage"], p["aov"], p["metric"]), []).append(p)
-    for group in groups.values():
-        for p in group:
-            p["on_front"] = not any(
-                q is not p and q["time_ms"] <= p["time_ms"] and q["error"] <= p["error"]
-                and (q["time_ms"] < p["time_ms"] or q["error"] < p["error"]) for q in group)
-    return sorted(points, key=lambda p: (p["stage"], p["aov"], p["metric"], p["backend"],
-                                         p["time_ms"]))
-
-
-def write_pareto(path: Path, points: list[dict]) -> Path:
-    buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, fieldnames=PARETO_COLUMNS, lineterminator="\n")
-    writer.writeheader()
-    for p in points:
-        flicker, bake_ms = p.get("flicker"), p.get("bake_ms")
-        writer.writerow({**p, "time_ms": repr(p["time_ms"]), "error": repr(p["error"]),
-                         "on_front": "true" if p["on_front"] else "false",
-                         "flicker": "" if flicker is None else repr(flicker),
-                         "bake_ms": "" if bake_ms is None else repr(bake_ms)})
-    write_text(path, buffer.getvalue())
-    return path
-
-
-def _spp(preset: str) -> int | None:
-    return int(preset[3:]) if preset.startswith("spp") and preset[3:].isdigit() else None
 
 
 # One marker per preset of a backend (the colour is the backend's): each point is named in the
@@ -189,7 +122,7 @@ def pareto_figure(stage: str, aov: str, metric: str, group: list[dict],
         t = [p["time_ms"] for p in line]
         e = [p["error"] for p in line]
         if backend == REFERENCE:
-            ladder = sorted(n for n in (_spp(p["preset"]) for p in line) if n)
+            ladder = sorted(n for n in (parse_spp(p["preset"]) for p in line) if n)
             (drawn,) = ax.plot(t, e, marker="s", color="black", lw=1.2,
                                label=f"reference, measured at {', '.join(map(str, ladder))} spp")
         else:
@@ -247,17 +180,17 @@ def _ideal_reference_line(ax, reference_points: list[dict], metric: str,
     full-spp reference's own noise disturbs least); ms per sample from the highest-spp point
     (the first render of a process also pays Mitsuba's kernel compilation). Drawn down to a
     third of the lowest error in the plot."""
-    pts = sorted((p for p in reference_points if _spp(p["preset"])),
-                 key=lambda p: _spp(p["preset"]))
+    pts = sorted((p for p in reference_points if parse_spp(p["preset"])),
+                 key=lambda p: parse_spp(p["preset"]))
     if not pts:
         return
     power = 1.0 if metric in SQUARED_ERRORS else 0.5
     first, last = pts[0], pts[-1]
-    ms_per_spp = last["time_ms"] / _spp(last["preset"])
-    start = _spp(first["preset"]) / 4
-    stop = _spp(first["preset"]) * (first["error"] / (lowest_error / 3)) ** (1 / power)
+    ms_per_spp = last["time_ms"] / parse_spp(last["preset"])
+    start = parse_spp(first["preset"]) / 4
+    stop = parse_spp(first["preset"]) * (first["error"] / (lowest_error / 3)) ** (1 / power)
     spp = np.logspace(math.log10(start), math.log10(max(stop, start * 10)), 50)
-    error = first["error"] * (spp / _spp(first["preset"])) ** -power
+    error = first["error"] * (spp / parse_spp(first["preset"])) ** -power
     ax.plot(spp * ms_per_spp, error, ls=":", color="black", lw=0.8,
             label=f"reference ideal (error ~ spp^-{power:g})")
 
@@ -293,7 +226,7 @@ def run_sweep(stages, options: ScoreOptions, console=None) -> SweepSummary:
         return SweepSummary(summary, None, [])
     points = pareto_points(summary.rows)
     out = Path(options.out)
-    pareto_csv = write_pareto(out / "pareto.csv", points)
+    pareto_csv = write_pareto(out / PARETO_FILE, points)
     reference_spp: dict[str, int] = {}
     for row in summary.rows:
         if row.get("reference_spp"):

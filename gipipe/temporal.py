@@ -50,6 +50,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gipipe.camera import Camera
+from gipipe.io.csv import FLICKER_REGION, SHOT_FRAME
 
 # A tap agrees with the reprojected point when their depths (seen from camera t) differ by less
 # than this fraction of the depth plus the tap's depth step to its neighbours. 1 % is well above
@@ -265,10 +266,6 @@ def shot_flicker(tests: list[np.ndarray], references: list[np.ndarray],
     if variances is None:
         total.floor_sum = None
     return total, pairs
-
-
-FLICKER_REGION = "surfaces"   # flicker is measured where the GI is (the region of rankings)
-SHOT_FRAME = "shot"           # the frame column of a whole shot's flicker rows
 
 
 def flicker_rows(labels: list[str], reprojections: list[Reprojection],

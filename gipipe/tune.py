@@ -63,6 +63,7 @@ from pathlib import Path
 from typing import Any
 
 from gipipe.errors import GipipeError
+from gipipe.io.aovs import FILE as AOVS_FILE
 
 log = logging.getLogger("gipipe")
 
@@ -429,7 +430,7 @@ class _Scorer:
             preset = "default"
             diffuse = f"{preset}-diffuse"
             if self.backend.shading == "diffuse" and (output_dir(
-                    self.out, stage, self.reference_backend, diffuse, frame) / "aovs.exr").exists():
+                    self.out, stage, self.reference_backend, diffuse, frame) / AOVS_FILE).exists():
                 preset = diffuse
             self.references[key] = load_reference(self.out, stage, preset, frame)
             self.regions[key] = read_regions(self.out, stage, frame)

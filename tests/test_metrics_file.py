@@ -119,8 +119,9 @@ def test_docs_document_every_column_that_is_written(tmp_path):
     from gipipe.backends.registry import available_backends
     from gipipe.render import render_scene, write_result
     from gipipe.scene.loader import load_stage
-    from gipipe.score import REFERENCE, write_rankings
-    from gipipe.sweep import write_pareto
+    from gipipe.io.outputs import REFERENCE
+    from gipipe.io.pareto import write_pareto
+    from gipipe.io.rankings import write_rankings
 
     from conftest import ROOT
 

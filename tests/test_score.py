@@ -186,7 +186,8 @@ def test_score_writes_tidy_rows_for_every_aov_region_and_metric(scored):
 def test_rankings_csv_decides_every_pair_once(scored):
     import csv
 
-    from gipipe.score import RANKINGS_COLUMNS, ranking_lines
+    from gipipe.io.rankings import COLUMNS as RANKINGS_COLUMNS
+    from gipipe.score import ranking_lines
 
     out, rows, backends = scored
     with open(out / "rankings.csv", newline="") as handle:
@@ -405,11 +406,11 @@ def test_sweep_plot_names_every_point_without_overlap_and_states_the_reference_s
     do), and the error axis says which reference: two at the sweep's 16 spp."""
     import matplotlib.pyplot as plt
 
-    from gipipe.report import _read_pareto
+    from gipipe.io.pareto import read_pareto
     from gipipe.sweep import PLOT_METRICS, pareto_figure
 
     out, backend = swept
-    points = [p for p in _read_pareto(out / "pareto.csv") if p["metric"] in PLOT_METRICS]
+    points = [p for p in read_pareto(out / "pareto.csv") if p["metric"] in PLOT_METRICS]
     groups = {}
     for p in points:
         groups.setdefault((p["stage"], p["aov"], p["metric"]), []).append(p)

@@ -78,6 +78,11 @@ _FLOATS = ("value", "time_ms", "bake_ms", "reference_rel_stderr", "noise_band")
 _INTS = ("width", "height", "reference_spp", "schema", "reference_non_finite")
 SCHEMA = 4   # metrics.csv schema version, written on every row (docs/scoring.md)
 SETTINGS_ID_DIGITS = 12   # hex digits of a settings_id: 48 bits, and the writer refuses a clash
+# Labels of the frame column beyond a frame's own (`gipipe.shot.frame_label`): a shot's aggregate
+# rows over its frames, and its whole-shot flicker rows; the region flicker rows are measured over.
+FRAME_AGGREGATES = ("mean", "worst")
+SHOT_FRAME = "shot"
+FLICKER_REGION = "surfaces"   # flicker is measured where the GI is (the region of rankings)
 
 
 class MetricsFileError(GipipeError):

@@ -60,6 +60,7 @@ import numpy as np
 from gipipe.backends.base import (Backend, ContractProfile, RenderResult, Settings,
                                   ao_radius_setting, setting)
 from gipipe.errors import BackendUnavailable, GipipeError
+from gipipe.io.aovs import variance_layer
 
 BAKE_VERSION = 10             # bump when a change alters baked values (invalidates caches);
                               # 3: the camera-relative Mitsuba frame (translate.py);
@@ -292,7 +293,7 @@ def _write_channel(folder: Path, lm: Lightmap) -> None:
 
     layers = {lm.name: lm.values[::-1]}           # file row 0 = v = 1 (USD st convention)
     if lm.variance is not None:
-        layers[f"{lm.name}_var"] = lm.variance[::-1]
+        layers[variance_layer(lm.name)] = lm.variance[::-1]
     write_layers(folder / f"{lm.name}.exr", layers,
                  {"gipipe:bake:key": lm.key, "gipipe:bake:ms": f"{lm.bake_ms:.3f}",
                   "gipipe:bake:samples": str(lm.samples), "gipipe:bake:rays": str(lm.rays),
@@ -311,7 +312,7 @@ def _read_channel(folder: Path, name: str, key: str) -> Lightmap | None:
         return None
     if meta.get("gipipe:bake:key") != key or name not in layers:
         return None
-    var = layers.get(f"{name}_var")
+    var = layers.get(variance_layer(name))
     return Lightmap(name, np.ascontiguousarray(layers[name][::-1]),
                     None if var is None else np.ascontiguousarray(var[::-1]), key,
                     float(meta.get("gipipe:bake:ms", 0.0)), int(meta.get("gipipe:bake:samples", 0)),

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gipipe.io.aovs import variance_layer
 from gipipe.jobs import job_key
 
 DISABLED = ("off", "none", "false", "0")
@@ -79,7 +80,7 @@ def load(root: Path, key: str) -> dict | None:
     for name, unit in info["units"].items():
         if name not in layers:
             return None
-        aovs[name] = (layers[name], layers.get(f"{name}_var"), unit)
+        aovs[name] = (layers[name], layers.get(variance_layer(name)), unit)
     return {"aovs": aovs, "metadata": info["metadata"], "log": info["log"],
             "timings_ms": info["timings_ms"]}
 
@@ -94,7 +95,7 @@ def store(root: Path, key: str, result) -> Path:
     for name, aov in result.aovs.items():
         layers[name] = aov.data
         if aov.variance is not None:
-            layers[f"{name}_var"] = aov.variance
+            layers[variance_layer(name)] = aov.variance
     write_layers(exr, layers, {"gipipe:cache_key": key})
     write_json(meta, {"units": {n: a.unit for n, a in result.aovs.items()},
                       "metadata": result.metadata, "log": result.log,
