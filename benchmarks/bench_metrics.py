@@ -104,7 +104,7 @@ def main(argv=None) -> int:
         print(f"{name:8s} frame {frame_ms[name]:9.1f} ms (median of {len(results)}, "
               f"{results[-1].clock}); aovs {', '.join(results[-1].aovs)}")
     try:
-        from gipipe.score import depth_for_edges
+        from gipipe.regions import depth_for_edges
 
         depth = depth_for_edges(scene)
         band = None if depth is None else M.edge_band(depth)

@@ -263,6 +263,7 @@ def _batch_wall_s(workers: int, quick: bool, one_core: bool) -> tuple[float, flo
     the summed time against one worker's says how much concurrent tasks slowed each other."""
     from distributed import Client, LocalCluster, get_task_stream
 
+    from gipipe.distributed import run_on_cluster
     from gipipe.score import ScoreOptions, run_score
     from rich.console import Console
 
@@ -282,7 +283,7 @@ def _batch_wall_s(workers: int, quick: bool, one_core: bool) -> tuple[float, flo
                 options = ScoreOptions(out=Path(tmp) / out, backends=("ssao", "gtao"),
                                        resolution=resolution, spp=BATCH_SPP[quick],
                                        scheduler=cluster.scheduler_address)
-                summary = run_score(stages, options, console)
+                summary = run_score(stages, options, console, run_on_cluster)
                 assert summary.exit_code == 0, summary.failures
 
             batch("warm", (16, 16))

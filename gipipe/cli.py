@@ -246,6 +246,16 @@ def _backend_list(text: str | None) -> tuple[str, ...] | None:
     return names
 
 
+def _executor(scheduler: str | None):
+    """Where ``--scheduler`` runs a score's jobs: the Dask cluster's executor
+    (`gipipe.distributed.run_on_cluster`), or None (this process; Dask is never imported)."""
+    if scheduler is None:
+        return None
+    from gipipe.distributed import run_on_cluster   # imports Dask
+
+    return run_on_cluster
+
+
 BackendsOpt = typer.Option(None, "--backends",
                            help="Comma-separated backends (default: every available one).")
 SchedulerOpt = typer.Option(None, "--scheduler", metavar="ADDRESS",
@@ -378,7 +388,7 @@ def score(stages: list[Path] = typer.Argument(..., help="USD stages or folders o
                            until_resolved=until, time_budget_s=time_budget, frames=frames,
                            merge=merge, skip_unavailable=skip_unavailable,
                            allocation=allocation)
-    summary = run_score(stages, options)
+    summary = run_score(stages, options, executor=_executor(scheduler))
     print_summary(summary)
     raise typer.Exit(summary.exit_code)
 
@@ -426,7 +436,7 @@ def sweep(stages: list[Path] = typer.Argument(..., help="USD stages or folders o
                            until_resolved=until, time_budget_s=time_budget,
                            frames=frames, skip_unavailable=skip_unavailable,
                            allocation=allocation)
-    result = run_sweep(stages, options)
+    result = run_sweep(stages, options, executor=_executor(scheduler))
     print_summary(result.score)
     if result.pareto_csv is not None:
         typer.echo(f"{result.pareto_csv} ({len(result.plots)} plot files in {out / 'plots'})")

@@ -258,8 +258,7 @@ def _biased_references(out: Path, preset: str) -> list[Finding]:
 
 
 def _is_monte_carlo(backend: str) -> bool:
-    from gipipe.backends.registry import get_backend
-    from gipipe.score import is_monte_carlo
+    from gipipe.backends.registry import get_backend, is_monte_carlo
 
     try:
         return is_monte_carlo(get_backend(backend))
@@ -309,8 +308,7 @@ def write_folder_baseline(out, baseline, reference_preset: str = "default") -> P
     from gipipe.io.atomic import write_json
     from gipipe.io.exr import write_layers
     from gipipe.io.outputs import output_dir, safe_name
-    from gipipe.render import read_result
-    from gipipe.score import load_reference
+    from gipipe.render import load_reference, read_result
 
     out, baseline = Path(out), Path(baseline)
     jobs = _scored_jobs(out)
@@ -343,8 +341,8 @@ def gate_folder(out, baseline, rules: ImageRules | None = None) -> GateReport:
     from gipipe.io.exr import read_layers
     from gipipe.io.outputs import output_dir, safe_name
     from gipipe.io.outputs import REFERENCE
-    from gipipe.render import read_result
-    from gipipe.score import load_reference, read_regions
+    from gipipe.io.regions import read_regions
+    from gipipe.render import load_reference, read_result
 
     rules = rules or ImageRules()
     out, baseline = Path(out), Path(baseline)

@@ -1,7 +1,8 @@
 """Render one stage with one backend and write the output contract (what ``gipipe render`` does).
 
 `render_scene` returns a `RenderResult`; `write_result` is the one writer of an output folder
-(``gipipe render`` and ``gipipe score`` alike) and `read_result` reads one back:
+(``gipipe render`` and ``gipipe score`` alike), `read_result` reads one back and
+`load_reference` the mean of a scored stage's two reference renders:
 
     DIR/<stage>/<backend>/<preset>/aovs.exr      layers <aov>.R/G/B or <aov>.Y, <aov>_var.*
                                                  (`gipipe.io.aovs`);
@@ -30,7 +31,7 @@ from gipipe.errors import StageError
 from gipipe.io.aovs import FILE as AOVS_FILE
 from gipipe.io.aovs import is_variance_layer, variance_layer
 from gipipe.io.atomic import write_json
-from gipipe.io.outputs import output_dir, safe_name, write_previews
+from gipipe.io.outputs import NOISE_BACKEND, REFERENCE, output_dir, safe_name, write_previews
 from gipipe.io.timings import read_timings, write_timings
 from gipipe.io.scene_warnings import warning_lines, write_warnings
 from gipipe.scene import Scene, load_stage
@@ -236,6 +237,17 @@ def read_result(folder: str | Path) -> RenderResult:
     result.metadata["non_finite"] = {name: int(stored.get(name, 0)) - present[name]
                                      for name in result.aovs if name in stored}
     return result
+
+
+def load_reference(out: Path, stage: str, preset: str, frame: str | None = None) -> RenderResult:
+    """The mean reference of a scored stage (of a shot's ``frame``), read back from ``out``
+    (the first render alone when there is no second); `OSError` / `ValueError` when the stage
+    was not scored."""
+    folders = [output_dir(out, stage, b, preset, frame) for b in (REFERENCE, NOISE_BACKEND)]
+    first = read_result(folders[0])
+    if not (folders[1] / AOVS_FILE).exists():
+        return first
+    return RenderResult.mean_of(first, read_result(folders[1]))
 
 
 def no_effects_message(scene: Scene, backend_name: str) -> str:

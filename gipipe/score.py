@@ -66,16 +66,19 @@ from gipipe import __version__
 from gipipe import allocation as A
 from gipipe import metrics as M
 from gipipe.backends.base import RenderResult
-from gipipe.errors import BackendUnavailable, GipipeError, StageError
+from gipipe.backends.registry import is_monte_carlo
+from gipipe.errors import GipipeError, StageError
 from gipipe.io.aovs import FILE as AOVS_FILE
 from gipipe.io.csv import write_metrics
 from gipipe.io.outputs import NOISE_BACKEND, REFERENCE, output_dir, safe_name, write_png
 from gipipe.io.pareto import spp_label
 from gipipe.io.rankings import FILE as RANKINGS_FILE
 from gipipe.io.rankings import read_rankings, write_rankings
+from gipipe.io.regions import write_regions
 from gipipe.jobs import (JOBS_DIR, Batch, JobId, job_key, job_lock, read_record, run_local,
                          write_record)
-from gipipe.render import read_result, render_scene, write_result
+from gipipe.regions import EDGE_BAND_PX, geometry_regions
+from gipipe.render import load_reference, read_result, render_scene, write_result
 
 log = logging.getLogger("gipipe")
 
@@ -106,10 +109,8 @@ ALLOCATIONS = ("adaptive", "whole-frame")
 # centre too; ``ScoreOptions.overrides={"reference": {"pixel_sampling": "box"}}`` overrides it.
 SCORE_PIXEL_SAMPLING = "centre"
 RANKING_REGIONS = ("surfaces",)   # the regions rankings.csv ranks (GI, not antialiasing)
-EDGE_BAND_PX = 3                # halos and missing senders live within a few pixels of silhouettes
 PSNR_CAP_DB = 100.0             # identical images: a finite stand-in for +inf (gates reject inf)
 STAGE_SUFFIXES = (".usda", ".usdc", ".usd", ".usdz")
-REGIONS_FILE = "regions.exr"    # DIR/<stage>/regions.exr: the region masks of the stage
 LEAK_AOV = "indirect"           # the AOV the leak rows measure (gipipe.metrics.leak_metrics)
 # Part of every score job's key: a change to the dark region's rule rescores every job.
 LEAK_RULE = (M.LEAK_DARK_FRACTION, M.LEAK_MIN_PIXELS, M.LEAK_MIN_SHARE, M.DARK_NEIGHBOURHOOD_PX)
@@ -439,37 +440,6 @@ def check_requests(stages, options: ScoreOptions) -> tuple[list, ScoreOptions, l
         skipped
 
 
-def is_monte_carlo(backend) -> bool:
-    """Whether a backend's image is a Monte Carlo estimate (the Mitsuba ray tracers: reference,
-    bake), whose seed `--seed` changes; the GL backends are deterministic images."""
-    return type(backend).__module__.startswith("gipipe.backends.mitsuba")
-
-
-def geometry_regions(scene) -> tuple[np.ndarray, np.ndarray] | None:
-    """((h, w) view depth, +inf on the background; (h, w) bool surfaces) from the geometry AOVs
-    of a backend that renders them (`gipipe.backends.registry.geometry_backend`), or None when
-    none can run here (only ``all`` pixels are scored then, and a note says so). Surfaces:
-    pixels that see geometry which emits nothing: no background, no emitter, no light shape
-    (emitting geometry in the AOV contract)."""
-    from gipipe.backends.registry import geometry_backend
-
-    try:
-        geometry = geometry_backend(("depth", "emission")).render_geometry(scene)
-    except (ImportError, BackendUnavailable) as exc:
-        log.warning("no geometry AOVs for the edge band and surfaces (%s); scoring 'all' "
-                    "pixels only", exc)
-        return None
-    depth = geometry.aovs["depth"].data.astype(np.float64)
-    covered = np.isfinite(depth)
-    return depth, covered & ~np.any(geometry.aovs["emission"].data > 0, axis=-1)
-
-
-def depth_for_edges(scene) -> np.ndarray | None:
-    """(h, w) view depth, +inf on the background (`geometry_regions`), or None without one."""
-    found = geometry_regions(scene)
-    return None if found is None else found[0]
-
-
 @dataclass
 class ReferenceState:
     """What every job of a stage needs from its reference job (`StageJobs.root_state`)."""
@@ -536,14 +506,10 @@ class StageJobs:
         return self.regions.get("edges")
 
     def write_regions(self) -> None:
-        """``DIR/<stage>/regions.exr`` (a frame: `regions_file`): the masks of `regions` as 0/1
-        layers (the folder gate measures the ``surfaces`` from it)."""
-        from gipipe.io.exr import write_layers
-
-        masks = {k: v.astype(np.float32) for k, v in self.regions.items() if v is not None}
-        if masks:
-            write_layers(regions_file(self.options.out, self.name, self.frame), masks,
-                         {"gipipe:edge_band_px": str(self.options.edge_band_px)})
+        """``DIR/<stage>/regions.exr`` (a frame: `gipipe.io.regions.regions_file`): the masks of
+        `regions` as 0/1 layers (the folder gate measures the ``surfaces`` from it)."""
+        write_regions(self.options.out, self.name, self.frame, self.regions,
+                      self.options.edge_band_px)
 
     def _reference_settings(self, seed_offset: int = 0, spp: int | None = None):
         from gipipe.backends.registry import get_backend
@@ -1140,36 +1106,6 @@ def decide_rankings(rows: list[dict], alpha: float = RANKING_ALPHA) -> list[dict
     return rows
 
 
-def regions_file(out: Path, stage: str, frame: str | None = None) -> Path:
-    """``DIR/<stage>/regions.exr``; a shot's frame: ``DIR/<stage>/regions_<frame>.exr``."""
-    name = REGIONS_FILE if frame is None else f"regions_{safe_name(frame)}.exr"
-    return Path(out) / safe_name(stage) / name
-
-
-def read_regions(out: Path, stage: str, frame: str | None = None) -> dict:
-    """The region masks `StageJobs.write_regions` left in a score folder ({"all": None} and
-    whatever it holds; only ``all`` when it holds none)."""
-    from gipipe.io.exr import read_layers
-
-    regions = {"all": None}
-    path = regions_file(out, stage, frame)
-    if path.exists():
-        layers, _ = read_layers(path)
-        regions.update({k: v > 0.5 for k, v in layers.items()})
-    return regions
-
-
-def load_reference(out: Path, stage: str, preset: str, frame: str | None = None) -> RenderResult:
-    """The mean reference of a scored stage (of a shot's ``frame``), read back from ``out``
-    (the first render alone when there is no second); `OSError` / `ValueError` when the stage
-    was not scored."""
-    folders = [output_dir(out, stage, b, preset, frame) for b in (REFERENCE, NOISE_BACKEND)]
-    first = read_result(folders[0])
-    if not (folders[1] / AOVS_FILE).exists():
-        return first
-    return RenderResult.mean_of(first, read_result(folders[1]))
-
-
 def stage_rankings(out: Path, stage: str, records: list[dict], reference_preset: str,
                    regions: dict, reference_spp: int | None,
                    region_names=RANKING_REGIONS) -> list[dict]:
@@ -1225,12 +1161,15 @@ def ranking_text(group: list[dict]) -> str:
     return text
 
 
-def run_score(stages, options: ScoreOptions, console=None) -> ScoreSummary:
+def run_score(stages, options: ScoreOptions, console=None, executor=None) -> ScoreSummary:
     """Score every stage (see the module doc); returns the rows and what failed.
 
-    The stages' job graphs (`StageJobs`) run in this process (`gipipe.jobs.run_local`), or on
-    the Dask cluster at ``options.scheduler`` (`gipipe.distributed.run_on_cluster`; without it
-    Dask is never imported)."""
+    The stages' job graphs (`StageJobs`) run in this process (`gipipe.jobs.run_local`), or,
+    given an ``executor``, where it runs them: ``executor(paths, options, progress,
+    drive_rounds)`` returns (the batch, the absolute ``--out``), as
+    `gipipe.distributed.run_on_cluster` does for the Dask cluster at ``options.scheduler``
+    (the CLI passes it with ``--scheduler``, so Dask is imported only then).
+    ``drive_rounds(paths, run_round, out)`` runs ``--until-resolved``'s rounds, None without."""
     from rich.console import Console
 
     from gipipe.progress import batch_progress
@@ -1239,6 +1178,9 @@ def run_score(stages, options: ScoreOptions, console=None) -> ScoreSummary:
     console = console or Console(stderr=True)
     # A shot is one unit (one graph: its reference, then its jobs) per frame (`gipipe.shot`);
     # every request the batch cannot honour is refused (or left out) before anything renders.
+    if options.scheduler and executor is None:
+        raise ValueError("run_score: options.scheduler needs an executor "
+                         "(gipipe.distributed.run_on_cluster)")
     paths, options, skipped = check_requests(stages, options)
     if options.until_resolved and any(isinstance(p, ShotFrame) for p in paths):
         raise GipipeError("--until-resolved: scores single frames; this batch has a shot "
@@ -1258,9 +1200,7 @@ def run_score(stages, options: ScoreOptions, console=None) -> ScoreSummary:
         ranked[stage.name], rounds[stage.name] = until_resolved(stage, run_jobs, console)
 
     with batch_progress(console) as progress:
-        if options.scheduler:
-            from gipipe.distributed import run_on_cluster
-
+        if executor is not None:
             def drive_rounds(stage_paths, run_round, out: Path) -> Batch:
                 batch, found, done = until_resolved_rounds(stage_paths, run_round, out,
                                                            options, console)
@@ -1268,8 +1208,8 @@ def run_score(stages, options: ScoreOptions, console=None) -> ScoreSummary:
                 rounds.update(done)
                 return batch
 
-            batch, out = run_on_cluster(paths, options, progress,
-                                        drive_rounds if options.until_resolved else None)
+            batch, out = executor(paths, options, progress,
+                                  drive_rounds if options.until_resolved else None)
         else:
             out = Path(options.out)
             out.mkdir(parents=True, exist_ok=True)

@@ -195,7 +195,7 @@ def _ideal_reference_line(ax, reference_points: list[dict], metric: str,
             label=f"reference ideal (error ~ spp^-{power:g})")
 
 
-def run_sweep(stages, options: ScoreOptions, console=None) -> SweepSummary:
+def run_sweep(stages, options: ScoreOptions, console=None, executor=None) -> SweepSummary:
     """Score every preset of every backend (and ``options.preset_files``) plus the reference
     ladder; write pareto.csv, plots."""
     from gipipe.backends.registry import available_backends, get_backend
@@ -221,7 +221,7 @@ def run_sweep(stages, options: ScoreOptions, console=None) -> SweepSummary:
                            time_budget_s=options.time_budget_s, frames=options.frames,
                            skip_unavailable=options.skip_unavailable,
                            allocation=options.allocation)
-    summary = run_score(stages, options, console)
+    summary = run_score(stages, options, console, executor)
     if not summary.rows:   # every stage failed: no empty pareto.csv either
         return SweepSummary(summary, None, [])
     points = pareto_points(summary.rows)

@@ -423,7 +423,8 @@ class _Scorer:
         """The mean reference this backend's rows were scored against: the materials=diffuse
         one where score rendered it for a Lambertian backend (`gipipe.score`, Materials)."""
         from gipipe.io.outputs import output_dir
-        from gipipe.score import load_reference, read_regions
+        from gipipe.io.regions import read_regions
+        from gipipe.render import load_reference
 
         key = (stage, frame)
         if key not in self.references:

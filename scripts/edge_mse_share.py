@@ -25,7 +25,7 @@ import gipipe  # noqa: E402,F401
 from gipipe import metrics as M  # noqa: E402
 from gipipe.render import render_scene  # noqa: E402
 from gipipe.scene import load_stage  # noqa: E402
-from gipipe.score import EDGE_BAND_PX, geometry_regions  # noqa: E402
+from gipipe.regions import EDGE_BAND_PX, geometry_regions  # noqa: E402
 
 
 def emitter_masks(scene) -> tuple[np.ndarray, np.ndarray]:

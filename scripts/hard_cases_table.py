@@ -73,7 +73,8 @@ def read_rankings(out: Path) -> list[dict]:
 def edge_rankings(out: Path, stages: list[str], reference_spp: dict) -> list[dict]:
     """The pairs of every stage ranked over its ``edges`` band, decided as one family."""
     from gipipe.jobs import JOBS_DIR
-    from gipipe.score import decide_rankings, read_regions, stage_rankings
+    from gipipe.io.regions import read_regions
+    from gipipe.score import decide_rankings, stage_rankings
 
     rows = []
     for stage in stages:

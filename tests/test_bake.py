@@ -806,7 +806,7 @@ def test_bake_agrees_with_the_reference_on_the_textured_teapot(tmp_path):
     pytest.importorskip("gipipe.backends.mitsuba.reference")
     from gipipe.configure import configure_stage
     from gipipe.render import render_scene
-    from gipipe.score import geometry_regions
+    from gipipe.regions import geometry_regions
 
     teapot = real_asset("Teapot", "Teapot.usd")
     (tmp_path / "fancy.usda").write_text(FANCY_TEAPOT.replace("TEAPOT", str(teapot)))

@@ -77,7 +77,7 @@ def calibration():
     from gipipe.scene import load_stage
     from gipipe import score
     from gipipe.backends.base import RenderResult
-    from gipipe.score import geometry_regions
+    from gipipe.regions import geometry_regions
 
     scene = load_stage(ROOT / "stages" / "cornell_box.usda", resolution=RESOLUTION)
     regions = geometry_regions(scene)

@@ -26,9 +26,10 @@ import pytest
 from rich.console import Console
 
 import gipipe  # noqa: F401  (before mitsuba, as everywhere)
-from gipipe.distributed import process_state
+from gipipe import score
+from gipipe.distributed import process_state, run_on_cluster
 from gipipe.jobs import JobId, job_paths
-from gipipe.score import ScoreOptions, run_score
+from gipipe.score import ScoreOptions
 
 from conftest import registered_backends
 
@@ -38,6 +39,14 @@ STAGES = [ROOT / "stages" / "wall_foot.usda", ROOT / "stages" / "lone_plane.usda
 BACKENDS = tuple(registered_backends(lambda b: b.screen_space)[:2])
 RESOLUTION, SPP = (24, 24), 16
 TIMINGS = {"time_ms", "bake_ms"}   # the only columns two runs may disagree on
+
+
+def run_score(stages, options, console=None):
+    """`gipipe.score.run_score` with the executor the CLI wires for ``--scheduler``."""
+    return score.run_score(stages, options, console,
+                           run_on_cluster if options.scheduler else None)
+
+
 BATCH_TIMEOUT_S = 150
 
 LOCAL_RUN = """

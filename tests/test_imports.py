@@ -21,13 +21,9 @@ PACKAGE = "gipipe"
 ROOT = Path(__file__).resolve().parents[1] / PACKAGE
 
 # Loops known to remain, each a set of modules a strongly connected component may stay within
-# (it may shrink as the loop is taken apart, never grow, and no other loop may appear).
-# The scoring layer's loop: score imports report (rankings) and distributed (the Dask
-# executor), report imports sweep (pareto.csv) and temporal, and sweep, temporal and
-# distributed import score back.
-KNOWN_LOOPS: list[frozenset[str]] = [
-    frozenset({"score", "distributed", "report", "sweep", "temporal"}),
-]
+# (it may shrink as the loop is taken apart, never grow, and no other loop may appear). None
+# remains: a new loop is broken by moving the shared piece down, not by listing it here.
+KNOWN_LOOPS: list[frozenset[str]] = []
 
 
 @dataclass(frozen=True)

@@ -208,7 +208,7 @@ FRAMED = {"box": BOX, "floor and wall": SCENE.split('def Camera "Other"')[0]}
 
 def _coverage(layer, resolution):
     """(h, w) bool: the pixels that see geometry, from the GL geometry pass (real render)."""
-    from gipipe.score import geometry_regions
+    from gipipe.regions import geometry_regions
 
     found = geometry_regions(load_stage(layer, resolution=resolution))
     if found is None:

@@ -23,8 +23,8 @@ from gipipe.io.csv import read_metrics
 from gipipe.io.exr import read_layers
 from gipipe.io.outputs import output_dir
 from gipipe.jobs import job_paths
-from gipipe.score import (NOISE_BACKEND, PSNR_CAP_DB, depth_for_edges, expand_stages,
-                          mark_resolved)
+from gipipe.regions import depth_for_edges
+from gipipe.score import NOISE_BACKEND, PSNR_CAP_DB, expand_stages, mark_resolved
 from gipipe.scene import load_stage
 
 from conftest import registered_backends
@@ -664,7 +664,8 @@ def test_two_rooms_scores_the_leak_of_every_backend_with_indirect_light(tmp_path
     room scores exactly that light."""
     from gipipe.backends.base import RenderResult
     from gipipe.render import read_result
-    from gipipe.score import leak_rows, read_regions
+    from gipipe.io.regions import read_regions
+    from gipipe.score import leak_rows
 
     # The screen-space ones: cheap (the bake's lightmaps of these rooms take half a minute).
     indirect = registered_backends(lambda b: b.screen_space and "indirect" in b.effects)

@@ -75,3 +75,9 @@ def geometry_backend(needs=("depth", "emission")) -> Backend:
         return backend
     raise BackendUnavailable("; ".join(reasons) or
                              f"no registered backend renders {', '.join(needs)}")
+
+
+def is_monte_carlo(backend) -> bool:
+    """Whether a backend's image is a Monte Carlo estimate (the Mitsuba ray tracers: reference,
+    bake), whose seed `--seed` changes; the GL backends are deterministic images."""
+    return type(backend).__module__.startswith("gipipe.backends.mitsuba")
