@@ -54,6 +54,11 @@ import numpy as np
 
 from gipipe.errors import GipipeError
 from gipipe.io.aovs import is_variance_layer, variance_layer
+from gipipe.io.atomic import write_json
+from gipipe.io.csv import read_metrics
+from gipipe.io.exr import read_layers, write_layers
+from gipipe.io.outputs import NOISE_BACKEND, REFERENCE, output_dir, safe_name
+from gipipe.io.regions import read_regions
 
 # One line, so that a CI log that ran the retired command says what to run instead.
 CSV_GATE_RETIRED = (
@@ -115,7 +120,6 @@ def gate_images(test_path, reference_path, method: str) -> list[tuple[str, "obje
     """Apply `gipipe.metrics.blender_gate` or `mitsuba_gate` to every layer the two EXRs share
     (``<layer>_var`` layers are the variances the Mitsuba test uses). Returns (layer, result)."""
     from gipipe import metrics
-    from gipipe.io.exr import read_layers
 
     if method not in ("blender", "mitsuba"):
         raise GipipeError(f"--image-test {method!r}: expected blender or mitsuba")
@@ -206,9 +210,6 @@ def load_image_rules(path: str | Path | None) -> ImageRules:
 def _scored_jobs(out: Path) -> dict[str, list[tuple[str, str]]]:
     """stage -> [(backend, preset)] of the approximations a score folder holds (its
     metrics.csv), without the reference and its noise twin."""
-    from gipipe.io.csv import read_metrics
-    from gipipe.io.outputs import NOISE_BACKEND, REFERENCE
-
     jobs: dict[str, set] = {}
     for row in read_metrics(Path(out) / "metrics.csv"):
         if row["backend"] not in (REFERENCE, NOISE_BACKEND):
@@ -240,9 +241,6 @@ REFERENCE_OUTLIER_FRACTION = 0.02
 def _biased_references(out: Path, preset: str) -> list[Finding]:
     """A ``biased-reference`` finding per (stage, AOV) whose reference replaced NaN/Inf values
     by 0 (``reference_non_finite`` of the run's metrics.csv rows; value: the count)."""
-    from gipipe.io.csv import read_metrics
-    from gipipe.io.outputs import REFERENCE
-
     try:
         rows = read_metrics(Path(out) / "metrics.csv")
     except (OSError, GipipeError):
@@ -305,9 +303,6 @@ def write_folder_baseline(out, baseline, reference_preset: str = "default") -> P
     import shutil
 
     from gipipe import __version__
-    from gipipe.io.atomic import write_json
-    from gipipe.io.exr import write_layers
-    from gipipe.io.outputs import output_dir, safe_name
     from gipipe.render import load_reference, read_result
 
     out, baseline = Path(out), Path(baseline)
@@ -338,10 +333,6 @@ def gate_folder(out, baseline, rules: ImageRules | None = None) -> GateReport:
     import json
 
     from gipipe import metrics as M
-    from gipipe.io.exr import read_layers
-    from gipipe.io.outputs import output_dir, safe_name
-    from gipipe.io.outputs import REFERENCE
-    from gipipe.io.regions import read_regions
     from gipipe.render import load_reference, read_result
 
     rules = rules or ImageRules()

@@ -27,13 +27,14 @@ import numpy as np
 from gipipe import __version__
 from gipipe.backends.base import AOV, RenderResult
 from gipipe.backends.registry import available_backends, get_backend
-from gipipe.errors import StageError
+from gipipe.errors import GipipeError, StageError
 from gipipe.io.aovs import FILE as AOVS_FILE
 from gipipe.io.aovs import is_variance_layer, variance_layer
 from gipipe.io.atomic import write_json
+from gipipe.io.exr import read_layers, write_layers
 from gipipe.io.outputs import NOISE_BACKEND, REFERENCE, output_dir, safe_name, write_previews
-from gipipe.io.timings import read_timings, write_timings
 from gipipe.io.scene_warnings import warning_lines, write_warnings
+from gipipe.io.timings import read_timings, write_timings
 from gipipe.scene import Scene, load_stage
 
 log = logging.getLogger("gipipe")
@@ -48,8 +49,6 @@ FLAG_SETTINGS = {"--spp": "spp", "--target-error": "target_error",
 def flag_overrides(backend_name: str, flags: dict) -> dict:
     """{setting: value} for the flags given (value not None); `GipipeError` naming the flag and
     the backend when the backend has no such setting."""
-    from gipipe.errors import GipipeError
-
     backend = get_backend(backend_name)
     known = set(backend.Settings.names())
     out = {}
@@ -91,7 +90,6 @@ def render_stage(stage: str | Path, backend_name: str, out: str | Path, *, prese
     contract. ``preset`` is a built-in preset's name or a ``.toml`` preset
     file (`gipipe.presets`, labelled by its stem). Returns the folder written: for a shot the
     one holding a folder per frame (``OUT/<stage>/<backend>/<preset>/<frame>/``)."""
-    from gipipe.errors import GipipeError
     from gipipe.presets import is_preset_file, load_preset_file
     from gipipe.shot import stage_shot
 
@@ -181,7 +179,6 @@ def write_result(result: RenderResult, out: str | Path, stage: str, backend: str
         metadata["gipipe:time_ms"] = f"{result.time_ms:.6f}"
     for key, value in result.metadata.items():
         metadata[f"gipipe:{key}"] = value if isinstance(value, str) else json.dumps(value)
-    from gipipe.io.exr import write_layers
 
     write_layers(folder / AOVS_FILE, layers, metadata)
     shared = {"shadow_maps": result.metadata["shadow_maps"]} \
@@ -214,8 +211,6 @@ class StoredSettings:
 def read_result(folder: str | Path) -> RenderResult:
     """The `RenderResult` `write_result` wrote into ``folder`` (labelled as the folder:
     backend, preset); `OSError` / `ValueError` when it holds none."""
-    from gipipe.io.exr import read_layers
-
     folder = Path(folder)
     layers, meta = read_layers(folder / AOVS_FILE)
     timings = read_timings(folder)
@@ -270,10 +265,6 @@ def claim_output(out: str | Path, scene: Scene) -> None:
     """Record which stage file OUT/<stage name>/ holds (``source.json``); refuse another file
     with the same name (two ``x.usda`` in different folders), as ``gipipe score`` does."""
     import json
-
-    from gipipe.errors import GipipeError
-    from gipipe.io.atomic import write_json
-    from gipipe.io.outputs import safe_name
 
     folder = Path(out) / safe_name(scene.name)
     marker = folder / SOURCE_FILE

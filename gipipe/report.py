@@ -55,11 +55,13 @@ from gipipe.errors import GipipeError
 from gipipe.io.aovs import FILE as AOVS_FILE
 from gipipe.io.atomic import write_text
 from gipipe.io.csv import FRAME_AGGREGATES, SHOT_FRAME, read_metrics
+from gipipe.io.exr import read_layers
 from gipipe.io.outputs import NOISE_BACKEND, REFERENCE, output_dir, safe_name
 from gipipe.io.pareto import FILE as PARETO_FILE
 from gipipe.io.pareto import pareto_points, read_pareto
 from gipipe.io.rankings import FILE as RANKINGS_FILE
 from gipipe.io.rankings import read_rankings
+from gipipe.io.scene_warnings import read_warnings
 
 AOV_ORDER = ("ao", "direct", "indirect", "emission", "beauty")
 # Columns of the ranking tables, in this order, when metrics.csv has them (all-pixel region).
@@ -188,7 +190,6 @@ def _stage_data(root: Path, stage: str, rows: list[dict], pareto: list[dict],
                      "glossy); " + ", ".join(diffuse) + " shade every material Lambertian and "
                      "are scored against a materials=diffuse reference (metrics.csv column "
                      "reference_materials)")
-    from gipipe.io.scene_warnings import read_warnings
 
     return {"name": stage, "width": first["width"], "height": first["height"], "notes": notes,
             "warnings": read_warnings(root, stage),
@@ -378,8 +379,6 @@ def _write_side_files(root: Path, stage: str, aovs: list[str], runs,
     own, so the viewer shows the error that was measured), of ``frame`` for a shot; returns
     ({"backend/preset": {aov: {"image" | "error" | "flip": rel path}}}, {aov: default exposure
     in stops})."""
-    from gipipe.io.exr import read_layers
-
     images: dict[str, dict] = {}
     exposure = {}
     for backend, preset in [(REFERENCE, "default")] + [r for r in runs

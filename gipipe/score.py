@@ -69,12 +69,14 @@ from gipipe.backends.base import RenderResult
 from gipipe.backends.registry import is_monte_carlo
 from gipipe.errors import GipipeError, StageError
 from gipipe.io.aovs import FILE as AOVS_FILE
-from gipipe.io.csv import write_metrics
+from gipipe.io.csv import read_metrics, write_metrics
+from gipipe.io.exr import write_layers
 from gipipe.io.outputs import NOISE_BACKEND, REFERENCE, output_dir, safe_name, write_png
 from gipipe.io.pareto import spp_label
 from gipipe.io.rankings import FILE as RANKINGS_FILE
 from gipipe.io.rankings import read_rankings, write_rankings
 from gipipe.io.regions import write_regions
+from gipipe.io.scene_warnings import warning_lines, write_warnings
 from gipipe.jobs import (JOBS_DIR, Batch, JobId, job_key, job_lock, read_record, run_local,
                          write_record)
 from gipipe.regions import EDGE_BAND_PX, geometry_regions
@@ -219,8 +221,6 @@ def write_error_maps(folder: Path, aov: str, test: np.ndarray, reference: np.nda
                      flip: np.ndarray | None) -> None:
     """errors_<aov>.exr (error_abs, error_rel, flip layers) and magma PNG heat maps (no flip
     layer or heat map when ``flip`` is None)."""
-    from gipipe.io.exr import write_layers
-
     maps = M.error_maps(test, reference)
     if flip is None:
         write_layers(folder / f"errors_{aov}.exr", maps, {"gipipe:aov": aov})
@@ -1257,8 +1257,6 @@ def record_warnings(out: Path, stages, console) -> None:
     trials, quiets them too) and written to ``DIR/<stage>/warnings.json``
     (`gipipe.io.scene_warnings`), which the report shows. stages: `gipipe.jobs.StageDone` of
     the batch."""
-    from gipipe.io.scene_warnings import warning_lines, write_warnings
-
     found: dict[str, tuple[str, list[str]]] = {}
     for stage in stages:
         path, warnings = found.setdefault(stage.name, (stage.summary["path"], []))
@@ -1275,8 +1273,6 @@ def previous_rows(out: Path) -> tuple[list[dict], list[dict]]:
     different resolutions or spp share one folder and one report; the kept rankings are decided
     again with the batch's (`decide_rankings` is family-wise over the file). A malformed file
     raises `GipipeError` (one line naming it)."""
-    from gipipe.io.csv import read_metrics
-
     path = out / "metrics.csv"
     rows = read_metrics(path) if path.exists() else []
     rankings = [{k: (None if v == "" else v) for k, v in r.items()}
