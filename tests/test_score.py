@@ -696,3 +696,14 @@ def test_two_rooms_scores_the_leak_of_every_backend_with_indirect_light(tmp_path
     found = {r["metric"]: r for r in leak_rows(planted, mean, surfaces)}
     assert found["leak"]["value"] == pytest.approx(0.125, rel=1e-6)
     assert found["leak"]["noise_band"] == 0.0       # both halves see the same dark room
+
+
+def test_run_score_with_a_scheduler_and_no_executor_refuses_before_any_work(tmp_path):
+    """`run_score` imports no executor: a caller naming a scheduler passes the one it wants
+    (the CLI: `gipipe.distributed.run_on_cluster`), or nothing runs and nothing is written."""
+    from gipipe.score import ScoreOptions, run_score
+
+    out = tmp_path / "out"
+    with pytest.raises(ValueError, match="executor"):
+        run_score([STAGES / "wall_foot.usda"], ScoreOptions(out=out, scheduler="tcp://127.0.0.1:1"))
+    assert not out.exists()
