@@ -53,6 +53,12 @@ from pathlib import Path
 import numpy as np
 
 from gipipe.errors import GipipeError
+from gipipe.io.aovs import is_variance_layer, variance_layer
+from gipipe.io.atomic import write_json
+from gipipe.io.csv import read_metrics
+from gipipe.io.exr import read_layers, write_layers
+from gipipe.io.outputs import NOISE_BACKEND, REFERENCE, output_dir, safe_name
+from gipipe.io.regions import read_regions
 
 # One line, so that a CI log that ran the retired command says what to run instead.
 CSV_GATE_RETIRED = (
@@ -114,7 +120,6 @@ def gate_images(test_path, reference_path, method: str) -> list[tuple[str, "obje
     """Apply `gipipe.metrics.blender_gate` or `mitsuba_gate` to every layer the two EXRs share
     (``<layer>_var`` layers are the variances the Mitsuba test uses). Returns (layer, result)."""
     from gipipe import metrics
-    from gipipe.io.exr import read_layers
 
     if method not in ("blender", "mitsuba"):
         raise GipipeError(f"--image-test {method!r}: expected blender or mitsuba")
@@ -123,7 +128,7 @@ def gate_images(test_path, reference_path, method: str) -> list[tuple[str, "obje
         ref, _ = read_layers(reference_path)
     except OSError as exc:
         raise GipipeError(str(exc)) from None
-    shared = [name for name in test if name in ref and not name.endswith("_var")]
+    shared = [name for name in test if name in ref and not is_variance_layer(name)]
     if not shared:
         raise GipipeError(f"{test_path} and {reference_path} share no image layer")
     results = []
@@ -131,8 +136,8 @@ def gate_images(test_path, reference_path, method: str) -> list[tuple[str, "obje
         if method == "blender":
             result = metrics.blender_gate(test[name], ref[name])
         else:
-            result = metrics.mitsuba_gate(test[name], ref[name], test.get(f"{name}_var"),
-                                          ref.get(f"{name}_var"))
+            result = metrics.mitsuba_gate(test[name], ref[name], test.get(variance_layer(name)),
+                                          ref.get(variance_layer(name)))
         results.append((name, result))
     return results
 
@@ -205,9 +210,6 @@ def load_image_rules(path: str | Path | None) -> ImageRules:
 def _scored_jobs(out: Path) -> dict[str, list[tuple[str, str]]]:
     """stage -> [(backend, preset)] of the approximations a score folder holds (its
     metrics.csv), without the reference and its noise twin."""
-    from gipipe.io.csv import read_metrics
-    from gipipe.io.outputs import NOISE_BACKEND, REFERENCE
-
     jobs: dict[str, set] = {}
     for row in read_metrics(Path(out) / "metrics.csv"):
         if row["backend"] not in (REFERENCE, NOISE_BACKEND):
@@ -239,9 +241,6 @@ REFERENCE_OUTLIER_FRACTION = 0.02
 def _biased_references(out: Path, preset: str) -> list[Finding]:
     """A ``biased-reference`` finding per (stage, AOV) whose reference replaced NaN/Inf values
     by 0 (``reference_non_finite`` of the run's metrics.csv rows; value: the count)."""
-    from gipipe.io.csv import read_metrics
-    from gipipe.io.outputs import REFERENCE
-
     try:
         rows = read_metrics(Path(out) / "metrics.csv")
     except (OSError, GipipeError):
@@ -257,8 +256,7 @@ def _biased_references(out: Path, preset: str) -> list[Finding]:
 
 
 def _is_monte_carlo(backend: str) -> bool:
-    from gipipe.backends.registry import get_backend
-    from gipipe.score import is_monte_carlo
+    from gipipe.backends.registry import get_backend, is_monte_carlo
 
     try:
         return is_monte_carlo(get_backend(backend))
@@ -305,11 +303,7 @@ def write_folder_baseline(out, baseline, reference_preset: str = "default") -> P
     import shutil
 
     from gipipe import __version__
-    from gipipe.io.atomic import write_json
-    from gipipe.io.exr import write_layers
-    from gipipe.io.outputs import output_dir, safe_name
-    from gipipe.render import read_result
-    from gipipe.score import load_reference
+    from gipipe.render import load_reference, read_result
 
     out, baseline = Path(out), Path(baseline)
     jobs = _scored_jobs(out)
@@ -319,7 +313,7 @@ def write_folder_baseline(out, baseline, reference_preset: str = "default") -> P
         folder = staging / safe_name(stage)
         reference = load_reference(out, stage, reference_preset)
         layers = dict(reference.images)
-        layers.update({f"{k}_var": v for k, v in reference.variances.items()})
+        layers.update({variance_layer(k): v for k, v in reference.variances.items()})
         write_layers(folder / REFERENCE_FILE, layers, {"gipipe:settings": reference.settings_json})
         for backend, preset in pairs:
             render = read_result(output_dir(out, stage, backend, preset))
@@ -339,11 +333,7 @@ def gate_folder(out, baseline, rules: ImageRules | None = None) -> GateReport:
     import json
 
     from gipipe import metrics as M
-    from gipipe.io.exr import read_layers
-    from gipipe.io.outputs import output_dir, safe_name
-    from gipipe.io.outputs import REFERENCE
-    from gipipe.render import read_result
-    from gipipe.score import load_reference, read_regions
+    from gipipe.render import load_reference, read_result
 
     rules = rules or ImageRules()
     out, baseline = Path(out), Path(baseline)
@@ -382,7 +372,7 @@ def gate_folder(out, baseline, rules: ImageRules | None = None) -> GateReport:
                     f"{_size(old_ref[aov])}, the run's {_size(image)}: score at the baseline's "
                     "--resolution, or write a new baseline with --update")
             result = M.compare_estimates(image, old_ref[aov], reference.variances.get(aov),
-                                         old_ref.get(f"{aov}_var"), *samples)
+                                         old_ref.get(variance_layer(aov)), *samples)
             findings.append(Finding(key + ("outlier_fraction",), "pass"
                                     if result.outlier_fraction <= REFERENCE_OUTLIER_FRACTION
                                     else "regression", None, result.outlier_fraction,

@@ -1,11 +1,13 @@
 """Render one stage with one backend and write the output contract (what ``gipipe render`` does).
 
 `render_scene` returns a `RenderResult`; `write_result` is the one writer of an output folder
-(``gipipe render`` and ``gipipe score`` alike) and `read_result` reads one back:
+(``gipipe render`` and ``gipipe score`` alike), `read_result` reads one back and
+`load_reference` the mean of a scored stage's two reference renders:
 
-    DIR/<stage>/<backend>/<preset>/aovs.exr      layers <aov>.R/G/B or <aov>.Y, <aov>_var.*;
+    DIR/<stage>/<backend>/<preset>/aovs.exr      layers <aov>.R/G/B or <aov>.Y, <aov>_var.*
+                                                 (`gipipe.io.aovs`);
                                                  gipipe:* metadata (backend, preset, settings, ...)
-    DIR/<stage>/<backend>/<preset>/timings.json  `TIMINGS_SCHEMA` (docs/scoring.md)
+    DIR/<stage>/<backend>/<preset>/timings.json  `gipipe.io.timings` (docs/scoring.md)
     DIR/<stage>/<backend>/<preset>/<aov>.png     previews (`gipipe.io.outputs.write_previews`)
     DIR/<stage>/warnings.json                    the scene's warnings, also printed once
                                                  (`gipipe.io.scene_warnings`)
@@ -25,10 +27,14 @@ import numpy as np
 from gipipe import __version__
 from gipipe.backends.base import AOV, RenderResult
 from gipipe.backends.registry import available_backends, get_backend
-from gipipe.errors import StageError
+from gipipe.errors import GipipeError, StageError
+from gipipe.io.aovs import FILE as AOVS_FILE
+from gipipe.io.aovs import is_variance_layer, variance_layer
 from gipipe.io.atomic import write_json
-from gipipe.io.outputs import output_dir, safe_name, write_previews
+from gipipe.io.exr import read_layers, write_layers
+from gipipe.io.outputs import NOISE_BACKEND, REFERENCE, output_dir, safe_name, write_previews
 from gipipe.io.scene_warnings import warning_lines, write_warnings
+from gipipe.io.timings import read_timings, write_timings
 from gipipe.scene import Scene, load_stage
 
 log = logging.getLogger("gipipe")
@@ -43,8 +49,6 @@ FLAG_SETTINGS = {"--spp": "spp", "--target-error": "target_error",
 def flag_overrides(backend_name: str, flags: dict) -> dict:
     """{setting: value} for the flags given (value not None); `GipipeError` naming the flag and
     the backend when the backend has no such setting."""
-    from gipipe.errors import GipipeError
-
     backend = get_backend(backend_name)
     known = set(backend.Settings.names())
     out = {}
@@ -86,7 +90,6 @@ def render_stage(stage: str | Path, backend_name: str, out: str | Path, *, prese
     contract. ``preset`` is a built-in preset's name or a ``.toml`` preset
     file (`gipipe.presets`, labelled by its stem). Returns the folder written: for a shot the
     one holding a folder per frame (``OUT/<stage>/<backend>/<preset>/<frame>/``)."""
-    from gipipe.errors import GipipeError
     from gipipe.presets import is_preset_file, load_preset_file
     from gipipe.shot import stage_shot
 
@@ -156,9 +159,6 @@ def _render_frame(stage, backend_name: str, out, preset: str, resolution, camera
 # The output folder: one writer, one reader
 # --------------------------------------------------------------------------------------------
 
-TIMINGS_SCHEMA = 1   # timings.json's "schema" (docs/scoring.md, "timings.json")
-
-
 def write_result(result: RenderResult, out: str | Path, stage: str, backend: str | None = None,
                  preset: str | None = None, frame: str | None = None) -> Path:
     """Write ``result`` into ``DIR/<stage>/<backend>/<preset>/`` (the module doc; a shot's
@@ -171,7 +171,7 @@ def write_result(result: RenderResult, out: str | Path, stage: str, backend: str
     for name, aov in result.aovs.items():
         layers[name] = aov.data
         if aov.variance is not None:
-            layers[f"{name}_var"] = aov.variance
+            layers[variance_layer(name)] = aov.variance
     metadata = {"gipipe:backend": backend, "gipipe:preset": preset,
                 "gipipe:settings": result.settings_json, "gipipe:version": __version__,
                 "gipipe:clock": result.clock}
@@ -179,13 +179,12 @@ def write_result(result: RenderResult, out: str | Path, stage: str, backend: str
         metadata["gipipe:time_ms"] = f"{result.time_ms:.6f}"
     for key, value in result.metadata.items():
         metadata[f"gipipe:{key}"] = value if isinstance(value, str) else json.dumps(value)
-    from gipipe.io.exr import write_layers
 
-    write_layers(folder / "aovs.exr", layers, metadata)
+    write_layers(folder / AOVS_FILE, layers, metadata)
     shared = {"shadow_maps": result.metadata["shadow_maps"]} \
         if "shadow_maps" in result.metadata else {}   # lights whose maps were rendered / reused
-    write_json(folder / "timings.json", {
-        "schema": TIMINGS_SCHEMA, "clock": result.clock, "passes_ms": result.timings_ms,
+    write_timings(folder, {
+        "clock": result.clock, "passes_ms": result.timings_ms,
         "total_ms": None if result.cached else result.time_ms, "cached": result.cached,
         **shared, "log": result.log, "non_finite": result.non_finite(),
         # What the view keeps resident from its precomputation (probes x bytes), when it has one.
@@ -212,11 +211,9 @@ class StoredSettings:
 def read_result(folder: str | Path) -> RenderResult:
     """The `RenderResult` `write_result` wrote into ``folder`` (labelled as the folder:
     backend, preset); `OSError` / `ValueError` when it holds none."""
-    from gipipe.io.exr import read_layers
-
     folder = Path(folder)
-    layers, meta = read_layers(folder / "aovs.exr")
-    timings = json.loads((folder / "timings.json").read_text())
+    layers, meta = read_layers(folder / AOVS_FILE)
+    timings = read_timings(folder)
     result = RenderResult(meta.get("gipipe:backend", ""), meta.get("gipipe:preset", ""),
                           StoredSettings(json.loads(meta.get("gipipe:settings", "{}"))),
                           timings_ms=dict(timings.get("passes_ms", {})),
@@ -226,8 +223,8 @@ def read_result(folder: str | Path) -> RenderResult:
     # Contiguous copies: reductions over them then sum in the same order as over a live
     # render's arrays, so a resumed run writes bit-identical statistics.
     for name, data in layers.items():
-        if not name.endswith("_var"):
-            variance = layers.get(f"{name}_var")
+        if not is_variance_layer(name):
+            variance = layers.get(variance_layer(name))
             result.aovs[name] = AOV(name, np.ascontiguousarray(data), "", None if variance is None
                                     else np.ascontiguousarray(variance))
     stored = timings.get("non_finite", {})
@@ -235,6 +232,17 @@ def read_result(folder: str | Path) -> RenderResult:
     result.metadata["non_finite"] = {name: int(stored.get(name, 0)) - present[name]
                                      for name in result.aovs if name in stored}
     return result
+
+
+def load_reference(out: Path, stage: str, preset: str, frame: str | None = None) -> RenderResult:
+    """The mean reference of a scored stage (of a shot's ``frame``), read back from ``out``
+    (the first render alone when there is no second); `OSError` / `ValueError` when the stage
+    was not scored."""
+    folders = [output_dir(out, stage, b, preset, frame) for b in (REFERENCE, NOISE_BACKEND)]
+    first = read_result(folders[0])
+    if not (folders[1] / AOVS_FILE).exists():
+        return first
+    return RenderResult.mean_of(first, read_result(folders[1]))
 
 
 def no_effects_message(scene: Scene, backend_name: str) -> str:
@@ -257,10 +265,6 @@ def claim_output(out: str | Path, scene: Scene) -> None:
     """Record which stage file OUT/<stage name>/ holds (``source.json``); refuse another file
     with the same name (two ``x.usda`` in different folders), as ``gipipe score`` does."""
     import json
-
-    from gipipe.errors import GipipeError
-    from gipipe.io.atomic import write_json
-    from gipipe.io.outputs import safe_name
 
     folder = Path(out) / safe_name(scene.name)
     marker = folder / SOURCE_FILE

@@ -66,12 +66,21 @@ from gipipe import __version__
 from gipipe import allocation as A
 from gipipe import metrics as M
 from gipipe.backends.base import RenderResult
-from gipipe.errors import BackendUnavailable, GipipeError, StageError
-from gipipe.io.csv import write_metrics
+from gipipe.backends.registry import is_monte_carlo
+from gipipe.errors import GipipeError, StageError
+from gipipe.io.aovs import FILE as AOVS_FILE
+from gipipe.io.csv import read_metrics, write_metrics
+from gipipe.io.exr import write_layers
 from gipipe.io.outputs import NOISE_BACKEND, REFERENCE, output_dir, safe_name, write_png
+from gipipe.io.pareto import spp_label
+from gipipe.io.rankings import FILE as RANKINGS_FILE
+from gipipe.io.rankings import read_rankings, write_rankings
+from gipipe.io.regions import write_regions
+from gipipe.io.scene_warnings import warning_lines, write_warnings
 from gipipe.jobs import (JOBS_DIR, Batch, JobId, job_key, job_lock, read_record, run_local,
                          write_record)
-from gipipe.render import read_result, render_scene, write_result
+from gipipe.regions import EDGE_BAND_PX, geometry_regions
+from gipipe.render import load_reference, read_result, render_scene, write_result
 
 log = logging.getLogger("gipipe")
 
@@ -102,10 +111,8 @@ ALLOCATIONS = ("adaptive", "whole-frame")
 # centre too; ``ScoreOptions.overrides={"reference": {"pixel_sampling": "box"}}`` overrides it.
 SCORE_PIXEL_SAMPLING = "centre"
 RANKING_REGIONS = ("surfaces",)   # the regions rankings.csv ranks (GI, not antialiasing)
-EDGE_BAND_PX = 3                # halos and missing senders live within a few pixels of silhouettes
 PSNR_CAP_DB = 100.0             # identical images: a finite stand-in for +inf (gates reject inf)
 STAGE_SUFFIXES = (".usda", ".usdc", ".usd", ".usdz")
-REGIONS_FILE = "regions.exr"    # DIR/<stage>/regions.exr: the region masks of the stage
 LEAK_AOV = "indirect"           # the AOV the leak rows measure (gipipe.metrics.leak_metrics)
 # Part of every score job's key: a change to the dark region's rule rescores every job.
 LEAK_RULE = (M.LEAK_DARK_FRACTION, M.LEAK_MIN_PIXELS, M.LEAK_MIN_SHARE, M.DARK_NEIGHBOURHOOD_PX)
@@ -214,8 +221,6 @@ def write_error_maps(folder: Path, aov: str, test: np.ndarray, reference: np.nda
                      flip: np.ndarray | None) -> None:
     """errors_<aov>.exr (error_abs, error_rel, flip layers) and magma PNG heat maps (no flip
     layer or heat map when ``flip`` is None)."""
-    from gipipe.io.exr import write_layers
-
     maps = M.error_maps(test, reference)
     if flip is None:
         write_layers(folder / f"errors_{aov}.exr", maps, {"gipipe:aov": aov})
@@ -435,37 +440,6 @@ def check_requests(stages, options: ScoreOptions) -> tuple[list, ScoreOptions, l
         skipped
 
 
-def is_monte_carlo(backend) -> bool:
-    """Whether a backend's image is a Monte Carlo estimate (the Mitsuba ray tracers: reference,
-    bake), whose seed `--seed` changes; the GL backends are deterministic images."""
-    return type(backend).__module__.startswith("gipipe.backends.mitsuba")
-
-
-def geometry_regions(scene) -> tuple[np.ndarray, np.ndarray] | None:
-    """((h, w) view depth, +inf on the background; (h, w) bool surfaces) from the geometry AOVs
-    of a backend that renders them (`gipipe.backends.registry.geometry_backend`), or None when
-    none can run here (only ``all`` pixels are scored then, and a note says so). Surfaces:
-    pixels that see geometry which emits nothing: no background, no emitter, no light shape
-    (emitting geometry in the AOV contract)."""
-    from gipipe.backends.registry import geometry_backend
-
-    try:
-        geometry = geometry_backend(("depth", "emission")).render_geometry(scene)
-    except (ImportError, BackendUnavailable) as exc:
-        log.warning("no geometry AOVs for the edge band and surfaces (%s); scoring 'all' "
-                    "pixels only", exc)
-        return None
-    depth = geometry.aovs["depth"].data.astype(np.float64)
-    covered = np.isfinite(depth)
-    return depth, covered & ~np.any(geometry.aovs["emission"].data > 0, axis=-1)
-
-
-def depth_for_edges(scene) -> np.ndarray | None:
-    """(h, w) view depth, +inf on the background (`geometry_regions`), or None without one."""
-    found = geometry_regions(scene)
-    return None if found is None else found[0]
-
-
 @dataclass
 class ReferenceState:
     """What every job of a stage needs from its reference job (`StageJobs.root_state`)."""
@@ -532,14 +506,10 @@ class StageJobs:
         return self.regions.get("edges")
 
     def write_regions(self) -> None:
-        """``DIR/<stage>/regions.exr`` (a frame: `regions_file`): the masks of `regions` as 0/1
-        layers (the folder gate measures the ``surfaces`` from it)."""
-        from gipipe.io.exr import write_layers
-
-        masks = {k: v.astype(np.float32) for k, v in self.regions.items() if v is not None}
-        if masks:
-            write_layers(regions_file(self.options.out, self.name, self.frame), masks,
-                         {"gipipe:edge_band_px": str(self.options.edge_band_px)})
+        """``DIR/<stage>/regions.exr`` (a frame: `gipipe.io.regions.regions_file`): the masks of
+        `regions` as 0/1 layers (the folder gate measures the ``surfaces`` from it)."""
+        write_regions(self.options.out, self.name, self.frame, self.regions,
+                      self.options.edge_band_px)
 
     def _reference_settings(self, seed_offset: int = 0, spp: int | None = None):
         from gipipe.backends.registry import get_backend
@@ -922,7 +892,7 @@ class StageJobs:
         from gipipe.backends.registry import get_backend
 
         jobs = [JobId(self.name, NOISE_BACKEND, self.options.reference_preset, self.frame)]
-        jobs += [JobId(self.name, REFERENCE, f"spp{n}", self.frame, spp=n)
+        jobs += [JobId(self.name, REFERENCE, spp_label(n), self.frame, spp=n)
                  for n in self.options.reference_spps]
         # A named backend that cannot be scored is refused before any render (`check_requests`);
         # here it is only met on a Dask worker, or left out with --skip-unavailable.
@@ -1122,9 +1092,6 @@ def rank_pairs(stage: str, renders: dict[tuple[str, str], RenderResult],
 
 
 RANKINGS_SCHEMA = 2   # 2 adds ``frame`` (a shot's frame label; empty for a single frame)
-RANKINGS_COLUMNS = ("schema", "stage", "aov", "region", "a", "a_preset", "b", "b_preset", "mse_a",
-                    "mse_b", "delta", "se", "z", "z_threshold", "verdict", "split_z",
-                    "heavy_tailed", "reference_spp", "equivalent", "frame")
 RANKING_ALPHA = 0.01   # family-wise level of the verdicts, over every row of rankings.csv
 
 
@@ -1137,60 +1104,6 @@ def decide_rankings(rows: list[dict], alpha: float = RANKING_ALPHA) -> list[dict
         tolerance = EQUIVALENCE_REL * max(abs(row["mse_a"]), abs(row["mse_b"])) + EQUIVALENCE_ABS
         row["equivalent"] = bool(abs(row["delta"]) + 2.0 * row["se"] < tolerance)
     return rows
-
-
-def write_rankings(path: Path, rows: list[dict]) -> Path:
-    """rankings.csv (docs/scoring.md), atomically; floats as ``repr``, sorted by pair."""
-    import csv
-    import io
-
-    from gipipe.io.atomic import write_text
-
-    def cell(value):
-        if value is None:
-            return ""
-        if isinstance(value, bool):
-            return "true" if value else "false"
-        return repr(float(value)) if isinstance(value, float) else str(value)
-
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(RANKINGS_COLUMNS)
-    order = ("stage", "frame", "aov", "region", "a", "a_preset", "b", "b_preset")
-    for row in sorted(rows, key=lambda r: tuple(r.get(k) or "" for k in order)):
-        writer.writerow([cell(row.get(c)) for c in RANKINGS_COLUMNS])
-    write_text(path, buffer.getvalue())
-    return Path(path)
-
-
-def regions_file(out: Path, stage: str, frame: str | None = None) -> Path:
-    """``DIR/<stage>/regions.exr``; a shot's frame: ``DIR/<stage>/regions_<frame>.exr``."""
-    name = REGIONS_FILE if frame is None else f"regions_{safe_name(frame)}.exr"
-    return Path(out) / safe_name(stage) / name
-
-
-def read_regions(out: Path, stage: str, frame: str | None = None) -> dict:
-    """The region masks `StageJobs.write_regions` left in a score folder ({"all": None} and
-    whatever it holds; only ``all`` when it holds none)."""
-    from gipipe.io.exr import read_layers
-
-    regions = {"all": None}
-    path = regions_file(out, stage, frame)
-    if path.exists():
-        layers, _ = read_layers(path)
-        regions.update({k: v > 0.5 for k, v in layers.items()})
-    return regions
-
-
-def load_reference(out: Path, stage: str, preset: str, frame: str | None = None) -> RenderResult:
-    """The mean reference of a scored stage (of a shot's ``frame``), read back from ``out``
-    (the first render alone when there is no second); `OSError` / `ValueError` when the stage
-    was not scored."""
-    folders = [output_dir(out, stage, b, preset, frame) for b in (REFERENCE, NOISE_BACKEND)]
-    first = read_result(folders[0])
-    if not (folders[1] / "aovs.exr").exists():
-        return first
-    return RenderResult.mean_of(first, read_result(folders[1]))
 
 
 def stage_rankings(out: Path, stage: str, records: list[dict], reference_preset: str,
@@ -1248,12 +1161,15 @@ def ranking_text(group: list[dict]) -> str:
     return text
 
 
-def run_score(stages, options: ScoreOptions, console=None) -> ScoreSummary:
+def run_score(stages, options: ScoreOptions, console=None, executor=None) -> ScoreSummary:
     """Score every stage (see the module doc); returns the rows and what failed.
 
-    The stages' job graphs (`StageJobs`) run in this process (`gipipe.jobs.run_local`), or on
-    the Dask cluster at ``options.scheduler`` (`gipipe.distributed.run_on_cluster`; without it
-    Dask is never imported)."""
+    The stages' job graphs (`StageJobs`) run in this process (`gipipe.jobs.run_local`), or,
+    given an ``executor``, where it runs them: ``executor(paths, options, progress,
+    drive_rounds)`` returns (the batch, the absolute ``--out``), as
+    `gipipe.distributed.run_on_cluster` does for the Dask cluster at ``options.scheduler``
+    (the CLI passes it with ``--scheduler``, so Dask is imported only then).
+    ``drive_rounds(paths, run_round, out)`` runs ``--until-resolved``'s rounds, None without."""
     from rich.console import Console
 
     from gipipe.progress import batch_progress
@@ -1262,6 +1178,9 @@ def run_score(stages, options: ScoreOptions, console=None) -> ScoreSummary:
     console = console or Console(stderr=True)
     # A shot is one unit (one graph: its reference, then its jobs) per frame (`gipipe.shot`);
     # every request the batch cannot honour is refused (or left out) before anything renders.
+    if options.scheduler and executor is None:
+        raise ValueError("run_score: options.scheduler needs an executor "
+                         "(gipipe.distributed.run_on_cluster)")
     paths, options, skipped = check_requests(stages, options)
     if options.until_resolved and any(isinstance(p, ShotFrame) for p in paths):
         raise GipipeError("--until-resolved: scores single frames; this batch has a shot "
@@ -1281,9 +1200,7 @@ def run_score(stages, options: ScoreOptions, console=None) -> ScoreSummary:
         ranked[stage.name], rounds[stage.name] = until_resolved(stage, run_jobs, console)
 
     with batch_progress(console) as progress:
-        if options.scheduler:
-            from gipipe.distributed import run_on_cluster
-
+        if executor is not None:
             def drive_rounds(stage_paths, run_round, out: Path) -> Batch:
                 batch, found, done = until_resolved_rounds(stage_paths, run_round, out,
                                                            options, console)
@@ -1291,8 +1208,8 @@ def run_score(stages, options: ScoreOptions, console=None) -> ScoreSummary:
                 rounds.update(done)
                 return batch
 
-            batch, out = run_on_cluster(paths, options, progress,
-                                        drive_rounds if options.until_resolved else None)
+            batch, out = executor(paths, options, progress,
+                                  drive_rounds if options.until_resolved else None)
         else:
             out = Path(options.out)
             out.mkdir(parents=True, exist_ok=True)
@@ -1325,7 +1242,7 @@ def run_score(stages, options: ScoreOptions, console=None) -> ScoreSummary:
         csv_path = write_metrics(out / "metrics.csv", all_rows)
         if not options.until_resolved:
             decide_rankings(rankings)
-        rankings_csv = write_rankings(out / "rankings.csv", rankings)
+        rankings_csv = write_rankings(out / RANKINGS_FILE, rankings)
     # a job failing in every --until-resolved round is one line
     return ScoreSummary(csv_path, all_rows, list(dict.fromkeys(batch.failures)),
                         unresolved_pairs(all_rows), batch.ran, batch.skipped,
@@ -1340,8 +1257,6 @@ def record_warnings(out: Path, stages, console) -> None:
     trials, quiets them too) and written to ``DIR/<stage>/warnings.json``
     (`gipipe.io.scene_warnings`), which the report shows. stages: `gipipe.jobs.StageDone` of
     the batch."""
-    from gipipe.io.scene_warnings import warning_lines, write_warnings
-
     found: dict[str, tuple[str, list[str]]] = {}
     for stage in stages:
         path, warnings = found.setdefault(stage.name, (stage.summary["path"], []))
@@ -1358,13 +1273,10 @@ def previous_rows(out: Path) -> tuple[list[dict], list[dict]]:
     different resolutions or spp share one folder and one report; the kept rankings are decided
     again with the batch's (`decide_rankings` is family-wise over the file). A malformed file
     raises `GipipeError` (one line naming it)."""
-    from gipipe.io.csv import read_metrics
-    from gipipe.report import read_rankings
-
     path = out / "metrics.csv"
     rows = read_metrics(path) if path.exists() else []
     rankings = [{k: (None if v == "" else v) for k, v in r.items()}
-                for r in read_rankings(out / "rankings.csv")["rows"]]
+                for r in read_rankings(out / RANKINGS_FILE)["rows"]]
     return rows, rankings
 
 
@@ -1447,7 +1359,7 @@ def _frame_reference(out: Path, name: str, label: str, options: ScoreOptions,
     one where its rows say ``diffuse`` and the frame has one (module doc, Materials)."""
     diffuse = f"{options.reference_preset}-diffuse"
     if materials == "diffuse" and (output_dir(out, name, REFERENCE, diffuse, label)
-                                   / "aovs.exr").exists():
+                                   / AOVS_FILE).exists():
         return load_reference(out, name, diffuse, label)
     return load_reference(out, name, options.reference_preset, label)
 

@@ -63,6 +63,7 @@ from pathlib import Path
 from typing import Any
 
 from gipipe.errors import GipipeError
+from gipipe.io.aovs import FILE as AOVS_FILE
 
 log = logging.getLogger("gipipe")
 
@@ -422,14 +423,15 @@ class _Scorer:
         """The mean reference this backend's rows were scored against: the materials=diffuse
         one where score rendered it for a Lambertian backend (`gipipe.score`, Materials)."""
         from gipipe.io.outputs import output_dir
-        from gipipe.score import load_reference, read_regions
+        from gipipe.io.regions import read_regions
+        from gipipe.render import load_reference
 
         key = (stage, frame)
         if key not in self.references:
             preset = "default"
             diffuse = f"{preset}-diffuse"
             if self.backend.shading == "diffuse" and (output_dir(
-                    self.out, stage, self.reference_backend, diffuse, frame) / "aovs.exr").exists():
+                    self.out, stage, self.reference_backend, diffuse, frame) / AOVS_FILE).exists():
                 preset = diffuse
             self.references[key] = load_reference(self.out, stage, preset, frame)
             self.regions[key] = read_regions(self.out, stage, frame)

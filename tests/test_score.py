@@ -23,8 +23,8 @@ from gipipe.io.csv import read_metrics
 from gipipe.io.exr import read_layers
 from gipipe.io.outputs import output_dir
 from gipipe.jobs import job_paths
-from gipipe.score import (NOISE_BACKEND, PSNR_CAP_DB, depth_for_edges, expand_stages,
-                          mark_resolved)
+from gipipe.regions import depth_for_edges
+from gipipe.score import NOISE_BACKEND, PSNR_CAP_DB, expand_stages, mark_resolved
 from gipipe.scene import load_stage
 
 from conftest import registered_backends
@@ -186,7 +186,8 @@ def test_score_writes_tidy_rows_for_every_aov_region_and_metric(scored):
 def test_rankings_csv_decides_every_pair_once(scored):
     import csv
 
-    from gipipe.score import RANKINGS_COLUMNS, ranking_lines
+    from gipipe.io.rankings import COLUMNS as RANKINGS_COLUMNS
+    from gipipe.score import ranking_lines
 
     out, rows, backends = scored
     with open(out / "rankings.csv", newline="") as handle:
@@ -405,11 +406,11 @@ def test_sweep_plot_names_every_point_without_overlap_and_states_the_reference_s
     do), and the error axis says which reference: two at the sweep's 16 spp."""
     import matplotlib.pyplot as plt
 
-    from gipipe.report import _read_pareto
+    from gipipe.io.pareto import read_pareto
     from gipipe.sweep import PLOT_METRICS, pareto_figure
 
     out, backend = swept
-    points = [p for p in _read_pareto(out / "pareto.csv") if p["metric"] in PLOT_METRICS]
+    points = [p for p in read_pareto(out / "pareto.csv") if p["metric"] in PLOT_METRICS]
     groups = {}
     for p in points:
         groups.setdefault((p["stage"], p["aov"], p["metric"]), []).append(p)
@@ -664,7 +665,8 @@ def test_two_rooms_scores_the_leak_of_every_backend_with_indirect_light(tmp_path
     room scores exactly that light."""
     from gipipe.backends.base import RenderResult
     from gipipe.render import read_result
-    from gipipe.score import leak_rows, read_regions
+    from gipipe.io.regions import read_regions
+    from gipipe.score import leak_rows
 
     # The screen-space ones: cheap (the bake's lightmaps of these rooms take half a minute).
     indirect = registered_backends(lambda b: b.screen_space and "indirect" in b.effects)
@@ -695,3 +697,14 @@ def test_two_rooms_scores_the_leak_of_every_backend_with_indirect_light(tmp_path
     found = {r["metric"]: r for r in leak_rows(planted, mean, surfaces)}
     assert found["leak"]["value"] == pytest.approx(0.125, rel=1e-6)
     assert found["leak"]["noise_band"] == 0.0       # both halves see the same dark room
+
+
+def test_run_score_with_a_scheduler_and_no_executor_refuses_before_any_work(tmp_path):
+    """`run_score` imports no executor: a caller naming a scheduler passes the one it wants
+    (the CLI: `gipipe.distributed.run_on_cluster`), or nothing runs and nothing is written."""
+    from gipipe.score import ScoreOptions, run_score
+
+    out = tmp_path / "out"
+    with pytest.raises(ValueError, match="executor"):
+        run_score([STAGES / "wall_foot.usda"], ScoreOptions(out=out, scheduler="tcp://127.0.0.1:1"))
+    assert not out.exists()
