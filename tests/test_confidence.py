@@ -32,7 +32,11 @@ from gipipe import metrics as M
 from gipipe.backends.registry import available_backends, get_backend
 
 ROOT = Path(__file__).resolve().parents[1]
-SEEDS = int(os.environ.get("GIPIPE_CALIBRATION_SEEDS", "24"))
+# The pooled spread of z over n seeds has a standard error of about 1 / sqrt(2 n): at 24 seeds
+# 0.14, so the 0.8-1.2 band was 1.4 standard errors wide and a code change that only reshuffles
+# random numbers moved beauty's adaptive spread to 1.27 (80 and 100 seeds: inside). At 100 it is
+# 0.07, the band 2.8 of them; the fixture costs about 20 s at 100.
+SEEDS = int(os.environ.get("GIPIPE_CALIBRATION_SEEDS", "100"))
 RESOLUTION = (16, 16)
 LOW_SPP = 16        # per render; the mean reference has 32
 HIGH_SPP = 4096     # per render: its variance is 1/256 of the low one's, negligible in z
