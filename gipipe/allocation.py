@@ -114,7 +114,13 @@ def allocate(weight: np.ndarray | None, budget: int, shape: tuple[int, int],
     rest = budget - floor * pixels
     if weight is None or rest <= 0:
         return counts.astype(np.int64)
-    weight = np.where(np.isfinite(weight), np.maximum(weight, 0.0), 0.0)
+    weight = np.asarray(weight, np.float64)
+    if not np.all(np.isfinite(weight)):
+        # The weights come from finite images and variances (Backend.render refuses any
+        # other), so a NaN or Inf here is a bug upstream: say so rather than starve the pixel.
+        raise ValueError(f"allocate: {int(np.count_nonzero(~np.isfinite(weight)))} non-finite "
+                         "pixel weight(s)")
+    weight = np.maximum(weight, 0.0)
     if not weight.any():
         return counts.astype(np.int64)
     # water-filling: share the rest by weight; pixels that reach the cap keep the cap and the

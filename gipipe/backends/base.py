@@ -600,6 +600,26 @@ class RenderResult:
 # The backend
 # --------------------------------------------------------------------------------------------
 
+def require_ray_tracing(backend: str, modules: tuple[str, ...] = ("mitsuba",)) -> None:
+    """`gipipe.errors.BackendUnavailable` unless Mitsuba's LLVM backend can run here (libLLVM
+    >= 16, `gipipe.llvm`) and ``modules`` import: the check a backend that precomputes with
+    Mitsuba runs before its GL view's own (`gipipe.backends.gl.context.get_context`)."""
+    import importlib
+
+    from gipipe.errors import BackendUnavailable
+    from gipipe.llvm import LLVMNotFound, require_libllvm
+
+    try:
+        require_libllvm()
+        for module in modules:
+            importlib.import_module(module)
+    except LLVMNotFound as exc:
+        raise BackendUnavailable(f"{backend}: {exc}") from None
+    except ImportError as exc:
+        raise BackendUnavailable(f"{backend}: {exc}; fix: pip install {' '.join(modules)}") \
+            from None
+
+
 @dataclass(frozen=True)
 class ContractProfile:
     """How the contract tests (tests/test_conventions.py) render a backend: the cheapest

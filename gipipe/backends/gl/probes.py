@@ -44,7 +44,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gipipe.backends.base import (Backend, ContractProfile, RenderResult, Settings,
-                                  frames_setting, setting, warmup_setting)
+                                  frames_setting, require_ray_tracing, setting, warmup_setting)
 from gipipe.backends.mitsuba.probes import PROBES_VERSION
 from gipipe.backends.passes import Pass, PassGraph
 
@@ -196,16 +196,8 @@ class ProbesBackend(Backend):
 
     def check_available(self) -> None:
         from gipipe.backends.gl.context import get_context
-        from gipipe.errors import BackendUnavailable
-        from gipipe.llvm import LLVMNotFound, require_libllvm
 
-        try:
-            require_libllvm()
-            import mitsuba  # noqa: F401
-        except LLVMNotFound as exc:
-            raise BackendUnavailable(f"probes: {exc}") from None
-        except ImportError as exc:
-            raise BackendUnavailable(f"probes: {exc}; fix: pip install mitsuba") from None
+        require_ray_tracing(self.name)
         get_context()
 
     def probe_view(self, scene, settings: ProbeSettings):

@@ -971,7 +971,9 @@ def direct_radiance(lighting: DirectLighting | None, albedo: np.ndarray,
         direct = read_texture(lighting.direct)[..., :3]
         if lighting.ambient is not None:
             direct = direct + read_texture(lighting.ambient)[..., :3] * albedo * geometry
-    return np.nan_to_num(direct, nan=0.0, posinf=0.0, neginf=0.0)
+    # No replacement of non-finite values: `Backend.render` refuses an image that has any, with
+    # their count, so a NaN from the shaders is found rather than painted black.
+    return direct
 
 
 class RasterBackend(Backend):

@@ -58,8 +58,8 @@ from pathlib import Path
 import numpy as np
 
 from gipipe.backends.base import (Backend, ContractProfile, RenderResult, Settings,
-                                  ao_radius_setting, setting)
-from gipipe.errors import BackendUnavailable, GipipeError
+                                  ao_radius_setting, require_ray_tracing, setting)
+from gipipe.errors import GipipeError
 from gipipe.io.aovs import variance_layer
 
 BAKE_VERSION = 10             # bump when a change alters baked values (invalidates caches);
@@ -966,18 +966,9 @@ class BakeBackend(Backend):
                                                "indirect_samples": 8, "frames": 1}, ao_drop=0.08)
 
     def check_available(self) -> None:
-        from gipipe.llvm import LLVMNotFound, require_libllvm
-
-        try:
-            require_libllvm()
-            import mitsuba  # noqa: F401
-            import xatlas  # noqa: F401
-        except LLVMNotFound as exc:
-            raise BackendUnavailable(f"bake: {exc}") from None
-        except ImportError as exc:
-            raise BackendUnavailable(f"bake: {exc}; fix: pip install mitsuba xatlas") from None
         from gipipe.backends.gl.context import get_context
 
+        require_ray_tracing(self.name, ("mitsuba", "xatlas"))
         get_context()
 
     def _render(self, scene, settings: BakeSettings, plan, *, ao_radius: float) -> RenderResult:

@@ -100,25 +100,24 @@ def register() -> None:
             geometric = dr.dot(si.n, si.to_world(si.wi)) * dr.dot(si.n, si.to_world(wo)) > 0
             return shading & geometric
 
-        def eval(self, ctx, si, wo, active=True):
+        def _query(self, method, ctx, si, wo, active):
+            """(active, ``method`` of the nested BSDF in the mapped frame) for ``wo``, with
+            the lit-side guard; eval, pdf and eval_pdf differ only in the method."""
             local, world, side = self._frame(si, active)
             active = mi.Bool(active) & self._lit_side(si, wo)
-            value = self.nested.eval(ctx, self._perturbed(si, local, world, side),
-                                     local.to_local(wo), active)
+            return active, method(ctx, self._perturbed(si, local, world, side),
+                                  local.to_local(wo), active)
+
+        def eval(self, ctx, si, wo, active=True):
+            active, value = self._query(self.nested.eval, ctx, si, wo, active)
             return dr.select(active, value, 0.0)
 
         def pdf(self, ctx, si, wo, active=True):
-            local, world, side = self._frame(si, active)
-            active = mi.Bool(active) & self._lit_side(si, wo)
-            pdf = self.nested.pdf(ctx, self._perturbed(si, local, world, side),
-                                  local.to_local(wo), active)
+            active, pdf = self._query(self.nested.pdf, ctx, si, wo, active)
             return dr.select(active, pdf, 0.0)
 
         def eval_pdf(self, ctx, si, wo, active=True):
-            local, world, side = self._frame(si, active)
-            active = mi.Bool(active) & self._lit_side(si, wo)
-            value, pdf = self.nested.eval_pdf(ctx, self._perturbed(si, local, world, side),
-                                              local.to_local(wo), active)
+            active, (value, pdf) = self._query(self.nested.eval_pdf, ctx, si, wo, active)
             return dr.select(active, value, 0.0), dr.select(active, pdf, 0.0)
 
         def sample(self, ctx, si, sample1, sample2, active=True):
