@@ -64,6 +64,7 @@ from typing import Any
 
 from gipipe.errors import GipipeError
 from gipipe.io.aovs import FILE as AOVS_FILE
+from gipipe.io.csv import cell as _cell
 
 log = logging.getLogger("gipipe")
 
@@ -813,14 +814,6 @@ def write_ladder_csv(path: Path, rows: list[dict]) -> Path:
 
 def _number(value: float | None) -> str:
     return "" if value is None else f"{value:.3g}"
-
-
-def _cell(value) -> str:
-    if value is None:
-        return ""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    return repr(float(value)) if isinstance(value, float) else str(value)
 
 
 def print_tune(result: TuneResult, console=None, rows: int = 20) -> None:

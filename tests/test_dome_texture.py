@@ -64,14 +64,7 @@ def _radiance_backends():
 
 
 def _render(backend: str, path) -> dict[str, np.ndarray]:
-    impl = get_backend(backend)
-    try:
-        impl.check_available()
-    except BackendUnavailable as exc:
-        pytest.skip(str(exc))
-    scene = load_stage(path)
-    result = impl.render(scene, fast_settings(backend, scene), PLAN.restricted(impl.effects))
-    return {k: v.data for k, v in result.aovs.items()}
+    return {k: v.data for k, v in _render_result(backend, path).aovs.items()}
 
 
 def _block(image: np.ndarray, x: float, y: float = 0.0, z: float = 0.0, half: int = 1):

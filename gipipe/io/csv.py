@@ -131,6 +131,16 @@ def _settings_table(rows) -> dict[str, object]:
     return table
 
 
+def cell(value) -> str:
+    """One CSV cell of gipipe's files: empty for None, true/false for a bool, a float as
+    ``repr`` (the shortest text that reads back to the same float), anything else as str."""
+    if value is None:
+        return ""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return repr(float(value)) if isinstance(value, float) else str(value)
+
+
 def _format(column: str, value) -> str:
     if value is None or value == "":
         return ""

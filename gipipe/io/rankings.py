@@ -16,6 +16,7 @@ from pathlib import Path
 
 from gipipe.errors import GipipeError
 from gipipe.io.atomic import write_text
+from gipipe.io.csv import cell as _cell
 
 FILE = "rankings.csv"
 COLUMNS = ("schema", "stage", "aov", "region", "a", "a_preset", "b", "b_preset", "mse_a",
@@ -26,14 +27,6 @@ REQUIRED = ("stage", "aov", "region", "a", "a_preset", "b", "b_preset", "mse_a",
             "z", "verdict")
 TEXT_COLUMNS = ("stage", "aov", "region", "a", "a_preset", "b", "b_preset", "verdict", "frame")
 _ORDER = ("stage", "frame", "aov", "region", "a", "a_preset", "b", "b_preset")
-
-
-def _cell(value) -> str:
-    if value is None:
-        return ""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    return repr(float(value)) if isinstance(value, float) else str(value)
 
 
 def write_rankings(path: Path, rows: list[dict]) -> Path:
