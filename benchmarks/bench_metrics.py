@@ -2,7 +2,7 @@
 
 Renders the Cornell box at 1280x720 with every available real-time backend, ``--repeat`` times
 each (the frame time is the median of the backend's own per-pass timers), then times the exact
-calls `gipipe.score.score_aovs` makes for one AOV: the FLIP map, the SSIM map, the all-pixel rows
+calls `gipipe.scoring.score.score_aovs` makes for one AOV: the FLIP map, the SSIM map, the all-pixel rows
 and the ``edges`` rows (both reusing those maps), and the error maps written beside the render.
 
 The reference role is played by the cheapest backend's own AOV, the test by a copy of it
@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 import gipipe  # noqa: F401  (drjit LLVM before anything imports mitsuba)
-from gipipe import metrics as M
+from gipipe.scoring import metrics as M
 from gipipe.backends.registry import available_backends
 from gipipe.render import render_scene
 from gipipe.scene import load_stage
@@ -104,7 +104,7 @@ def main(argv=None) -> int:
         print(f"{name:8s} frame {frame_ms[name]:9.1f} ms (median of {len(results)}, "
               f"{results[-1].clock}); aovs {', '.join(results[-1].aovs)}")
     try:
-        from gipipe.regions import depth_for_edges
+        from gipipe.scoring.regions import depth_for_edges
 
         depth = depth_for_edges(scene)
         band = None if depth is None else M.edge_band(depth)

@@ -34,7 +34,7 @@ import numpy as np
 
 import gipipe  # noqa: F401  (drjit's LLVM before anything imports mitsuba)
 from gipipe.backends.registry import available_backends, get_backend
-from gipipe.effects import EffectPlan
+from gipipe.scene.effects import EffectPlan
 from gipipe.errors import GipipeError
 from gipipe.scene import load_stage
 

@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import gipipe  # noqa: E402,F401  (before mitsuba)
-from gipipe.effects import EffectPlan  # noqa: E402
+from gipipe.scene.effects import EffectPlan  # noqa: E402
 from gipipe.scene import load_stage  # noqa: E402
 
 

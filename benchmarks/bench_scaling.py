@@ -264,7 +264,7 @@ def _batch_wall_s(workers: int, quick: bool, one_core: bool) -> tuple[float, flo
     from distributed import Client, LocalCluster, get_task_stream
 
     from gipipe.distributed import run_on_cluster
-    from gipipe.score import ScoreOptions, run_score
+    from gipipe.scoring.score import ScoreOptions, run_score
     from rich.console import Console
 
     stages = [ROOT / "stages" / f"{s}.usda" for s in BATCH_STAGES[:2 if quick else 4]]

@@ -40,7 +40,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from gipipe.score import ScoreOptions, pair_decided, run_score  # noqa: E402
+from gipipe.scoring.score import ScoreOptions, pair_decided, run_score  # noqa: E402
 
 
 def _run(stage, out: Path, resolution: int, **options):
@@ -57,7 +57,7 @@ def _warm_up(stage, resolution: int) -> None:
     ``stage``: a few samples per pixel, in both material modes."""
     import numpy as np
 
-    from gipipe import score
+    from gipipe.scoring import score
     from gipipe.backends.registry import get_backend
     from gipipe.scene import load_stage
 

@@ -12,9 +12,9 @@ _configure_drjit_llvm()
 
 
 def _register_usd_schema() -> None:
-    """Make gipipe's codeless API schema known to usd-core (`gipipe.schema`) before this process
+    """Make gipipe's codeless API schema known to usd-core (`gipipe.backends.schema`) before this process
     opens a stage: usd-core reads its schemas once, at the first stage it opens."""
-    from gipipe.schema import register
+    from gipipe.backends.schema import register
 
     register()
 

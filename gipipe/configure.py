@@ -16,7 +16,7 @@ With ``frame``, a perspective camera that fits the visible geometry to the frame
 asset without a camera needs before it can be rendered.
 
 Where it writes settings, the RenderSettings prim gets gipipe's applied API schema
-(`gipipe.schema.API_NAME`), so USD tools know the attributes' types, defaults and docs.
+(`gipipe.backends.schema.API_NAME`), so USD tools know the attributes' types, defaults and docs.
 
 Every layer is written atomically (an in-memory layer exported to a temporary file, renamed onto
 the target): a configure that fails leaves no file, or the previous one, behind.
@@ -32,9 +32,9 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from gipipe.effects import EFFECTS, parse_effects
+from gipipe.scene.effects import EFFECTS, parse_effects
 from gipipe.errors import GipipeError, StageError
-from gipipe.schema import apply as apply_schema
+from gipipe.backends.schema import apply as apply_schema
 
 DEFAULT_SETTINGS_PATH = "/Render/Settings"
 # Root-layer metadata a sublayering layer must carry over for the composed stage to mean the same.
@@ -151,7 +151,7 @@ def configure(stage_path: str | os.PathLike, *, effects: list[str] | None = None
     """Author gipipe's settings into ``into`` (a new layer over the stage) or, with
     ``in_place``, into the stage itself; exactly one of the two.
 
-    effects: tokens from `gipipe.effects.EFFECTS` (an empty list authors ``[]``: nothing);
+    effects: tokens from `gipipe.scene.effects.EFFECTS` (an empty list authors ``[]``: nothing);
     ao_radius: stage units, > 0; camera: path of a UsdGeom.Camera on the stage;
     resolution: (width, height) pixels; frame: define a camera framing the visible geometry
     (`frame_camera`) and make it the render camera. Nothing given: the RenderSettings prim is
@@ -226,7 +226,7 @@ def _author(layer, file: Path, effects, ao_radius, camera, resolution,
                                    f"{', '.join(cams) or 'none'}")
     rs = _settings_prim(stage)
     prim = rs.GetPrim()
-    apply_schema(prim)      # typed, documented attributes for USD tools (`gipipe.schema`)
+    apply_schema(prim)      # typed, documented attributes for USD tools (`gipipe.backends.schema`)
     if effects is not None:
         prim.CreateAttribute("gipipe:effects", Sdf.ValueTypeNames.TokenArray, custom=True,
                              variability=Sdf.VariabilityUniform).Set(effects)

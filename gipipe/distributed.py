@@ -1,6 +1,6 @@
 """Batches over a Dask cluster: ``gipipe score/sweep --scheduler ADDRESS``.
 
-The same job graph as a local run (`gipipe.score.StageJobs`), run by `gipipe.jobs.run_dask` on
+The same job graph as a local run (`gipipe.scoring.score.StageJobs`), run by `gipipe.jobs.run_dask` on
 the workers of a running ``dask scheduler`` instead of this process: the same jobs, keys,
 records, locks and output contract. This module holds what is particular to a cluster: the
 connection, the checks a worker makes before it opens a stage, and a worker's long-lived state.
@@ -19,7 +19,7 @@ The task graph, per stage::
 The reference task also computes the stage's regions (edge band and surfaces, from one render of
 geometry AOVs), which every job reuses.
 The client never loads a stage or touches an image: it receives job records (metric rows), and
-`gipipe.score.run_score` builds ``metrics.csv`` from them as it does for a local run, so the two
+`gipipe.scoring.score.run_score` builds ``metrics.csv`` from them as it does for a local run, so the two
 CSVs hold the same rows and values (timings aside).
 
 Assumptions a cluster must meet (docs/cluster.md):
@@ -55,7 +55,7 @@ from pathlib import Path
 from gipipe import __version__
 from gipipe.errors import GipipeError
 from gipipe.jobs import Batch, one_line, run_dask
-from gipipe.score import ScoreOptions, StageJobs, resume_point
+from gipipe.scoring.score import ScoreOptions, StageJobs, resume_point
 
 CONNECT_TIMEOUT_S = 30     # a scheduler that does not answer in 30 s is not there
 WORKER_WAIT_S = 120        # workers started next to the scheduler may still be importing
@@ -81,7 +81,7 @@ class WorkerStages:
 
     options: ScoreOptions
     # --until-resolved: the reference's spp this round; None: the stage's resume point
-    # (`gipipe.score.resume_point`, the same on every worker until the client records a round)
+    # (`gipipe.scoring.score.resume_point`, the same on every worker until the client records a round)
     spp: int | None = None
 
     def __call__(self, path, worker: str) -> StageJobs:
@@ -176,7 +176,7 @@ def run_on_cluster(paths, options: ScoreOptions, progress, drive_rounds=None) ->
     """(the batch, the absolute --out) of ``paths``' job graphs run on the cluster at
     ``options.scheduler``. Workers see absolute paths (the shared filesystem) and run their
     jobs in-process. ``drive_rounds(paths, run_round, out)``, when given, runs
-    ``--until-resolved``'s rounds (`gipipe.score.until_resolved_rounds`) on one client:
+    ``--until-resolved``'s rounds (`gipipe.scoring.score.until_resolved_rounds`) on one client:
     ``run_round(paths, spp)`` is one `run_dask` batch with the reference at that spp."""
     out = Path(options.out).resolve()
     out.mkdir(parents=True, exist_ok=True)

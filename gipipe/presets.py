@@ -108,7 +108,7 @@ def load_preset_file(path: str | Path, backend: str | None = None) -> PresetFile
 
 
 def preset_files_by_backend(presets: list[PresetFile]) -> dict[str, dict[str, dict]]:
-    """{backend: {label: values}} (what `gipipe.score.ScoreOptions.preset_files` takes); two
+    """{backend: {label: values}} (what `gipipe.scoring.score.ScoreOptions.preset_files` takes); two
     different files with one label for one backend are an error naming both."""
     out: dict[str, dict[str, dict]] = {}
     paths: dict[tuple[str, str], Path] = {}
@@ -153,7 +153,7 @@ def write_preset_file(path: str | Path, backend: str, values: Mapping[str, Any],
 def score_presets(files: list[str | Path], backends: tuple[str, ...] | None,
                   presets: dict[str, tuple[str, ...]] | None = None):
     """What ``--preset FILE`` does to a score or sweep: (backends, presets, preset_files) for
-    `gipipe.score.ScoreOptions`. Each file's label joins its backend's ``presets`` (given:
+    `gipipe.scoring.score.ScoreOptions`. Each file's label joins its backend's ``presets`` (given:
     sweep's ladder; else the file's preset alone); ``backends`` default to the files' backends,
     and a file whose backend they leave out is an error naming it."""
     loaded = [load_preset_file(f) for f in files]

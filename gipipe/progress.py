@@ -30,7 +30,7 @@ import threading
 import time
 from dataclasses import dataclass
 
-from gipipe.effects import AO_DEFINITION
+from gipipe.scene.effects import AO_DEFINITION
 from gipipe.errors import GipipeError
 
 PROGRESS_INTERVAL_ENV = "GIPIPE_PROGRESS_INTERVAL"

@@ -37,7 +37,7 @@ class ShotFrame(NamedTuple):
     """One frame of a shot as a unit of a batch (`gipipe.jobs.run_local` / ``run_dask`` take
     stage paths): os.PathLike and ``str`` as its stage file, so everything that names or opens
     the stage sees the file, and it carries the time code and label its graph loads and
-    writes under (`gipipe.score.StageJobs`)."""
+    writes under (`gipipe.scoring.score.StageJobs`)."""
 
     path: str
     time: float
@@ -306,7 +306,7 @@ def shot_aggregates(rows: list[dict]) -> list[dict]:
     frames; ``resolved`` only when every frame is) and a ``worst`` row (the worst frame's value:
     the lowest PSNR / SSIM, the highest of any other metric, with that frame's ``resolved`` and
     ``noise_band``). Other columns come from the first frame's row; ``time_ms`` is the mean."""
-    from gipipe.metrics import higher_is_better
+    from gipipe.scoring.metrics import higher_is_better
 
     groups: dict[tuple, list[dict]] = {}
     for row in rows:

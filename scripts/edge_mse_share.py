@@ -9,7 +9,7 @@ the share of the debiased squared error sum_p (|x - r|^2 - tr V_p) that falls on
 pixels, on the emitter's edge (emitter pixels within one pixel of a non-emitter pixel, and the
 non-emitter pixels within one pixel of the emitter), on the `edges` band `gipipe score` scores,
 and on `surfaces`; with the debiased MSE over all pixels. Regions come from the geometry
-AOVs as in `gipipe.score`. The reference cache is off (both renders are timed).
+AOVs as in `gipipe.scoring.score`. The reference cache is off (both renders are timed).
 """
 from __future__ import annotations
 
@@ -22,10 +22,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 import gipipe  # noqa: E402,F401
-from gipipe import metrics as M  # noqa: E402
+from gipipe.scoring import metrics as M  # noqa: E402
 from gipipe.render import render_scene  # noqa: E402
 from gipipe.scene import load_stage  # noqa: E402
-from gipipe.regions import EDGE_BAND_PX, geometry_regions  # noqa: E402
+from gipipe.scoring.regions import EDGE_BAND_PX, geometry_regions  # noqa: E402
 
 
 def emitter_masks(scene) -> tuple[np.ndarray, np.ndarray]:

@@ -8,9 +8,9 @@ every backend (finite, AO in [0, 1], radiance >= 0), and replaces what lies betw
 ``<!-- hard-cases-table:begin -->`` and ``<!-- hard-cases-table:end -->`` of docs/hard-cases.md
 with one table per (AOV, region): per case the backends from lowest debiased MSE up, each
 neighbour pair with its delta +- SE and z, ``<`` where the pair is decided and ``~`` where it
-is a tie (`gipipe.score.ranking_text`). The ``surfaces`` tables are the score's
+is a tie (`gipipe.scoring.score.ranking_text`). The ``surfaces`` tables are the score's
 ``rankings.csv`` as written (its Sidak family: every row of the file); the ``edges`` tables rank
-the same images over the edge band (`gipipe.score.stage_rankings`), decided as a family of
+the same images over the edge band (`gipipe.scoring.score.stage_rankings`), decided as a family of
 their own. The prose around the markers (what fails and why) is written by hand.
 
     .venv/bin/python scripts/hard_cases_table.py --leak [--out out/leak] [--spp 256]
@@ -74,7 +74,7 @@ def edge_rankings(out: Path, stages: list[str], reference_spp: dict) -> list[dic
     """The pairs of every stage ranked over its ``edges`` band, decided as one family."""
     from gipipe.jobs import JOBS_DIR
     from gipipe.io.regions import read_regions
-    from gipipe.score import decide_rankings, stage_rankings
+    from gipipe.scoring.score import decide_rankings, stage_rankings
 
     rows = []
     for stage in stages:
@@ -103,7 +103,7 @@ def bounds_check(out: Path) -> dict[tuple[str, str], str]:
 
 
 def tables(rankings: list[dict], verdicts: dict) -> str:
-    from gipipe.score import ranking_text
+    from gipipe.scoring.score import ranking_text
 
     groups = defaultdict(list)
     for row in rankings:
@@ -148,7 +148,7 @@ def leak_table(out: Path) -> str:
     """The leak rows of OUT's metrics.csv: per stage and run, leak and leak_rel (+- their noise
     band), the indirect debiased MSE over the surfaces, time per frame and one-off bake."""
     from gipipe.io.csv import read_metrics
-    from gipipe.metrics import DARK_REGION, LEAK_DARK_FRACTION
+    from gipipe.scoring.metrics import DARK_REGION, LEAK_DARK_FRACTION
 
     rows = read_metrics(out / "metrics.csv")
     runs = sorted({(r["stage"], r["backend"], r["preset"]) for r in rows})

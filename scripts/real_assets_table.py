@@ -19,7 +19,7 @@ command line uses, so a refusal or failure reads as a user would see it:
 3. **What a user does before scoring**: a stage without a camera gets ``gipipe configure FILE
    --frame``; a stage that asks for no effect gets ``--effects ao,direct,indirect,emission``,
    both written ``--into`` a scratch layer that sublayers the asset (the asset is untouched).
-4. ``gipipe score`` (`gipipe.score.run_score`), once per registered approximation
+4. ``gipipe score`` (`gipipe.scoring.score.run_score`), once per registered approximation
    (`gipipe.backends.registry.available_backends`) at ``--resolution`` and ``--spp`` (the
    reference's samples per pixel), FLIP off, each backend's default preset, into one scratch
    folder per stage (the reference is rendered once and reused by the later calls). A backend
@@ -167,7 +167,7 @@ def score_one(stage: Path, backend: str, out: Path, resolution, spp: int) -> dic
     from gipipe.backends.registry import get_backend
     from gipipe.errors import GipipeError
     from gipipe.io.outputs import output_dir
-    from gipipe.score import ScoreOptions, run_score
+    from gipipe.scoring.score import ScoreOptions, run_score
 
     options = ScoreOptions(out=out, backends=(backend,), resolution=resolution, spp=spp,
                            flip=False)

@@ -17,7 +17,7 @@ sys.path.insert(0, str(ROOT))
 
 import gipipe  # noqa: E402
 from gipipe.browser import launch  # noqa: E402
-from gipipe.report import build_report  # noqa: E402
+from gipipe.scoring.report import build_report  # noqa: E402
 
 IMAGES = ROOT / "docs" / "images"
 

@@ -1,4 +1,4 @@
-"""`gipipe.allocation`: Neyman allocation of reference samples over pixels (pure numpy).
+"""`gipipe.scoring.allocation`: Neyman allocation of reference samples over pixels (pure numpy).
 
 Known answers: the counts add up to the budget, every pixel has the floor, no pixel is above
 the cap; away from both the counts are proportional to the weight; that allocation's variance
@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gipipe import allocation as A
+from gipipe.scoring import allocation as A
 
 
 def test_counts_add_up_with_floor_and_cap():
@@ -51,7 +51,7 @@ def test_no_weight_gives_the_floor_alone():
 
 def test_pair_weight_is_the_variance_of_the_delta():
     """sum_p U_p / n is mse_delta's squared standard error with per-pixel variance s^2 / n."""
-    from gipipe import metrics as M
+    from gipipe.scoring import metrics as M
 
     rng = np.random.default_rng(5)
     a, b = rng.random((8, 8, 3)), rng.random((8, 8, 3))

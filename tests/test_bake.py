@@ -17,7 +17,7 @@ import gipipe  # noqa: F401  (sets DRJIT_LIBLLVM_PATH before drjit loads)
 from gipipe.backends.mitsuba import atlas as atlas_mod
 from gipipe.backends.mitsuba.bake import (BakeBackend, BakeSettings, bake_lightmaps,
                                           clear_memory_cache)
-from gipipe.effects import EffectPlan
+from gipipe.scene.effects import EffectPlan
 from gipipe.errors import SettingsError
 from gipipe.scene import load_stage
 
@@ -470,7 +470,7 @@ def test_view_of_cornell_box_is_finite_and_reads_no_hole():
         assert np.all(np.isfinite(aov.data)), aov.name
     assert result.metadata["unfilled_lookups"] == 0
     assert result.metadata["bake_ms"] > 0 and "lightmap_shading" in result.timings_ms
-    # The one-off bake is the "bake" pass (gipipe.score splits it off); the rest is per frame.
+    # The one-off bake is the "bake" pass (gipipe.scoring.score splits it off); the rest is per frame.
     assert result.timings_ms["bake"] == pytest.approx(result.metadata["bake_ms"])
     assert result.time_ms - result.timings_ms["bake"] == pytest.approx(
         result.metadata["frame_ms"], abs=1e-3)
@@ -806,7 +806,7 @@ def test_bake_agrees_with_the_reference_on_the_textured_teapot(tmp_path):
     pytest.importorskip("gipipe.backends.mitsuba.reference")
     from gipipe.configure import configure_stage
     from gipipe.render import render_scene
-    from gipipe.regions import geometry_regions
+    from gipipe.scoring.regions import geometry_regions
 
     teapot = real_asset("Teapot", "Teapot.usd")
     (tmp_path / "fancy.usda").write_text(FANCY_TEAPOT.replace("TEAPOT", str(teapot)))

@@ -167,8 +167,8 @@ def Camera "Camera"
 def test_preview_frames_the_geometry_and_the_frustum_both(usda, cli, tmp_path):
     """A camera 500 units from 100-unit geometry, looking past it: the overview's pinhole
     (30 degrees vertical, 4:3) holds every corner of the bounds and every frustum line end."""
-    from gipipe import preview
-    from gipipe.preview import framed_points
+    from gipipe.cli import preview
+    from gipipe.cli.preview import framed_points
 
     path = usda(GROUND + FAR_CAMERA, camera=False)
     scene = load_stage(path)

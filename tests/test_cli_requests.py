@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 
 from gipipe.backends.registry import available_backends
-from gipipe.effects import AO_DEFINITION
+from gipipe.scene.effects import AO_DEFINITION
 from gipipe.io.csv import read_metrics, write_metrics
 
 from conftest import registered_backends

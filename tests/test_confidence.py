@@ -1,6 +1,6 @@
 """Calibration of the confidence `gipipe score` puts on its numbers.
 
-The standard errors of `gipipe.metrics.mse_debiased` and `mse_delta` are only worth printing when
+The standard errors of `gipipe.scoring.metrics.mse_debiased` and `mse_delta` are only worth printing when
 they are the real spread of the estimate. Tested here with the real path tracer on tiny frames:
 over independent seed pairs of a low-spp reference (the mean of two renders, as `score` uses),
 the z-score of each measurement against the same quantity from a high-spp reference has a
@@ -9,7 +9,7 @@ within the sampling interval of its own spread), and the debiased MSE's mean ove
 the seeds matches the high-spp value within 2 standard errors (the raw MSE does not: its bias is
 the reference's variance).
 
-The same holds with the adaptive allocation of ``--until-resolved`` (`gipipe.score.allocate_batch`):
+The same holds with the adaptive allocation of ``--until-resolved`` (`gipipe.scoring.score.allocate_batch`):
 each seed pair's low-spp reference is the pilot; a batch of the same total samples is spread
 over pixels by the Neyman weights of every pair (all held open) and the debiased MSEs, traced
 with fresh sample streams, and its z against the high-spp value has unit spread too.
@@ -28,7 +28,7 @@ import numpy as np
 import pytest
 
 import gipipe  # noqa: F401
-from gipipe import metrics as M
+from gipipe.scoring import metrics as M
 from gipipe.backends.registry import available_backends, get_backend
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -79,9 +79,9 @@ def calibration():
         pytest.skip("the Mitsuba reference backend is not available")
     from gipipe.render import render_scene
     from gipipe.scene import load_stage
-    from gipipe import score
+    from gipipe.scoring import score
     from gipipe.backends.base import RenderResult
-    from gipipe.regions import geometry_regions
+    from gipipe.scoring.regions import geometry_regions
 
     scene = load_stage(ROOT / "stages" / "cornell_box.usda", resolution=RESOLUTION)
     regions = geometry_regions(scene)
@@ -99,7 +99,7 @@ def calibration():
     def adaptive(seed: int, pilot: RenderResult) -> tuple[RenderResult, dict]:
         """The adaptive batch after ``pilot``: LOW_SPP x pixels samples per integrator and
         reference, by `score.allocate_batch` with every pair held open."""
-        from gipipe.allocation import pilot_spread
+        from gipipe.scoring.allocation import pilot_spread
 
         regions = {"surfaces": surfaces}
         rows = score.decide_rankings(score.rank_pairs("calibration", results, pilot, regions))

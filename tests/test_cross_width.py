@@ -60,7 +60,7 @@ def _failing(report) -> list[str]:
 
 @pytest.mark.slow
 def test_every_vector_width_and_seed_passes_against_another_widths_baseline(tmp_path):
-    from gipipe.gate import gate_folder, write_folder_baseline
+    from gipipe.scoring.gate import gate_folder, write_folder_baseline
 
     widths = drjit_width.available_widths()
     if len(widths) < 2:

@@ -26,10 +26,10 @@ import pytest
 from rich.console import Console
 
 import gipipe  # noqa: F401  (before mitsuba, as everywhere)
-from gipipe import score
+from gipipe.scoring import score
 from gipipe.distributed import process_state, run_on_cluster
 from gipipe.jobs import JobId, job_paths
-from gipipe.score import ScoreOptions
+from gipipe.scoring.score import ScoreOptions
 
 from conftest import registered_backends
 
@@ -42,7 +42,7 @@ TIMINGS = {"time_ms", "bake_ms"}   # the only columns two runs may disagree on
 
 
 def run_score(stages, options, console=None):
-    """`gipipe.score.run_score` with the executor the CLI wires for ``--scheduler``."""
+    """`gipipe.scoring.score.run_score` with the executor the CLI wires for ``--scheduler``."""
     return score.run_score(stages, options, console,
                            run_on_cluster if options.scheduler else None)
 

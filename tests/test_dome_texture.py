@@ -20,9 +20,9 @@ import pytest
 
 import gipipe  # noqa: F401  (before mitsuba)
 from gipipe.backends.registry import available_backends, get_backend
-from gipipe.effects import EffectPlan
+from gipipe.scene.effects import EffectPlan
 from gipipe.errors import BackendUnavailable
-from gipipe.lights import latlong_directions
+from gipipe.scene.lights import latlong_directions
 from gipipe.scene import load_stage
 
 from conftest import stage_text

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from gipipe.effects import EFFECTS, EffectPlan, infer_effects, parse_effects
+from gipipe.scene.effects import EFFECTS, EffectPlan, infer_effects, parse_effects
 from gipipe.errors import StageError
 from gipipe.scene import load_stage
 

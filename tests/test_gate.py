@@ -9,7 +9,7 @@ import pytest
 
 import gipipe  # noqa: F401
 from gipipe.cli import main
-from gipipe.gate import RulesError, load_image_rules
+from gipipe.scoring.gate import RulesError, load_image_rules
 from gipipe.io.csv import COLUMNS, MetricsFileError, read_metrics, write_metrics
 from gipipe.io.exr import write_layers
 

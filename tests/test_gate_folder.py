@@ -1,4 +1,4 @@
-"""The score-folder gate (`gipipe.gate.gate_folder`): it passes when only the Monte Carlo seeds
+"""The score-folder gate (`gipipe.scoring.gate.gate_folder`): it passes when only the Monte Carlo seeds
 change and fails on each planted change to an approximation or to the reference.
 
 Real renders at 32x32 with a 256-spp reference (what `make gate` runs). The AO-only wall-foot
@@ -14,7 +14,7 @@ import pytest
 
 import gipipe  # noqa: F401
 from gipipe.backends.registry import available_backends
-from gipipe.gate import gate_folder, write_folder_baseline
+from gipipe.scoring.gate import gate_folder, write_folder_baseline
 
 ROOT = Path(__file__).resolve().parents[1]
 WALL_FOOT = ROOT / "stages" / "wall_foot.usda"
@@ -28,7 +28,7 @@ needs = pytest.mark.skipif(not {"reference", *AO_BACKENDS} <= set(available_back
 
 
 def _score(out: Path, stage: Path, backends, seed=None, overrides=None) -> Path:
-    from gipipe.score import ScoreOptions, run_score
+    from gipipe.scoring.score import ScoreOptions, run_score
 
     summary = run_score([stage], ScoreOptions(out=out, backends=tuple(backends),
                                               resolution=RESOLUTION, spp=SPP, seed=seed,
@@ -106,7 +106,7 @@ def test_a_reference_with_one_bounce_fewer_fails(tmp_path):
 
 @needs
 def test_a_run_at_another_resolution_is_one_line_exit_2(wall_baseline, cli):
-    from gipipe.score import ScoreOptions, run_score
+    from gipipe.scoring.score import ScoreOptions, run_score
 
     baseline, root = wall_baseline
     run_score([WALL_FOOT], ScoreOptions(out=root / "small", backends=("gtao",), resolution=(16, 16),

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 import gipipe  # noqa: F401  (before anything that may import drjit)
-from gipipe.effects import EffectPlan
+from gipipe.scene.effects import EffectPlan
 from gipipe.errors import BackendUnavailable, SettingsError
 from gipipe.scene import load_stage
 

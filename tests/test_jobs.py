@@ -142,10 +142,10 @@ def _imports(relative: str) -> set[str]:
 
 
 @pytest.mark.parametrize("module, forbidden", [
-    ("gipipe/score.py", "gipipe.backends.gl"),         # geometry AOVs come through the registry
+    ("gipipe/scoring/score.py", "gipipe.backends.gl"),         # geometry AOVs come through the registry
     ("gipipe/distributed.py", "gipipe.backends.gl.gbuffer"),
     ("gipipe/io/outputs.py", "gipipe.backends"),       # I/O knows files, not backends
-    ("gipipe/report.py", "gipipe.score"),
+    ("gipipe/scoring/report.py", "gipipe.scoring.score"),
     ("gipipe/render.py", "gipipe.backends.gl"),
     ("gipipe/jobs.py", "gipipe.backends.mitsuba"),     # backends declare their code versions
 ])

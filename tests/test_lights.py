@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gipipe.lights import LightInputs, blackbody_rgb, radiometric, scaled_emission
+from gipipe.scene.lights import LightInputs, blackbody_rgb, radiometric, scaled_emission
 from gipipe.scene import load_stage
 
 
@@ -190,7 +190,7 @@ def test_mesh_light_api_makes_an_emissive_mesh(usda):
 
 
 def test_info_reports_power_or_radiance_per_light(usda):
-    from gipipe.info import stage_info
+    from gipipe.cli.info import stage_info
 
     info = stage_info(load_stage(usda(LIGHTS)))
     by_type = {l["type"]: l for l in info["lights"]}

@@ -16,7 +16,7 @@ from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade
 
 import gipipe  # noqa: F401  (sets DRJIT_LIBLLVM_PATH before drjit loads)
 from gipipe.backends.registry import available_backends, get_backend
-from gipipe.effects import EffectPlan
+from gipipe.scene.effects import EffectPlan
 from gipipe.errors import BackendUnavailable, StageError
 from gipipe.render import render_scene
 from gipipe.scene import load_stage

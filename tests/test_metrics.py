@@ -1,4 +1,4 @@
-"""Analytic tests of gipipe.metrics: known inputs with known answers, then the two image gates
+"""Analytic tests of gipipe.scoring.metrics: known inputs with known answers, then the two image gates
 on constructed deterministic and (seeded) Monte Carlo images."""
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import gipipe  # noqa: F401  (sets up drjit's LLVM before anything else)
-from gipipe import metrics as M
+from gipipe.scoring import metrics as M
 
 RNG_SEED = 20261213
 

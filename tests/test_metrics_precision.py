@@ -1,4 +1,4 @@
-"""gipipe.metrics' shortcuts against the slow, obvious computations they replace: float32
+"""gipipe.scoring.metrics' shortcuts against the slow, obvious computations they replace: float32
 arithmetic against float64, one-pass statistics against the per-metric functions, and the HDR-FLIP
 exposure rule against the parameters flip-evaluator itself reports."""
 from __future__ import annotations
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import gipipe  # noqa: F401  (sets up drjit's LLVM before anything else)
-from gipipe import metrics as M
+from gipipe.scoring import metrics as M
 
 RNG_SEED = 20261213
 SHAPE = (48, 64)

@@ -24,7 +24,7 @@ from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade
 
 import gipipe  # noqa: F401  (sets DRJIT_LIBLLVM_PATH before drjit loads)
 from gipipe.backends.registry import get_backend
-from gipipe.effects import EffectPlan
+from gipipe.scene.effects import EffectPlan
 from gipipe.errors import BackendUnavailable
 from gipipe.render import render_scene
 from gipipe.scene import load_stage

@@ -4,11 +4,11 @@ Each built-in stage with light is written here directly as a Mitsuba scene dict 
 usd-core reads (``UsdGeom.Mesh`` points and faces under ``ComputeLocalToWorldTransform``,
 PointInstancer instances from ``ComputeInstanceTransformsAtTime``, ``UsdShade`` bound
 materials, ``UsdLux`` inputs, ``UsdGeom.Camera.GetCamera()``), in world
-units, with none of gipipe (not `gipipe.backends.mitsuba.translate`, not `gipipe.lights`), and
+units, with none of gipipe (not `gipipe.backends.mitsuba.translate`, not `gipipe.scene.lights`), and
 rendered with Mitsuba's stock ``path`` integrator inside ``moment`` (per-sample variance, CIE
 XYZ). gipipe's reference ``beauty`` of the same stage must pass Mitsuba's image test: a per-pixel
 two-sided z-test, Sidak-corrected to alpha 0.01 over the image, at least 99.75% of pixel-channels
-consistent (`gipipe.metrics.mitsuba_gate`, each image with its own variance), and the image
+consistent (`gipipe.scoring.metrics.mitsuba_gate`, each image with its own variance), and the image
 mean within 3 standard errors.
 
 Normal-mapped materials: generated stages (a floor with a random tangent-space normal map,
@@ -42,7 +42,7 @@ import pytest
 
 import gipipe  # noqa: F401
 from gipipe.backends.registry import get_backend
-from gipipe.metrics import mitsuba_gate
+from gipipe.scoring.metrics import mitsuba_gate
 from gipipe.render import render_scene
 from gipipe.scene import load_stage
 
@@ -634,7 +634,7 @@ def test_reference_normal_map_matches_mitsuba_reading_the_stage_itself(seed, wid
     decoding, scale and bias, its v flip, the tangent frame, the texture's wrap) against
     Mitsuba's own normalmap reading the PNG, by the image test of the module doc."""
     from gipipe.backends.mitsuba.translate import set_variant
-    from gipipe.effects import EffectPlan
+    from gipipe.scene.effects import EffectPlan
 
     monkeypatch.setenv("GIPIPE_CACHE", str(tmp_path / "cache"))
     set_variant("llvm_ad_rgb")
@@ -753,7 +753,7 @@ def test_reference_normal_map_seen_at_grazing_matches_the_lambert_integral(seed,
     Lambert with the mapped normal within GRAZING_TOLERANCE (Mitsuba's normalmap, which gipipe
     used before, read 1.1-1.5 x here)."""
     from gipipe.backends.mitsuba.translate import set_variant
-    from gipipe.effects import EffectPlan
+    from gipipe.scene.effects import EffectPlan
 
     monkeypatch.setenv("GIPIPE_CACHE", str(tmp_path / "cache"))
     set_variant("llvm_ad_rgb")

@@ -15,7 +15,7 @@ from conftest import registered_backends
 from gipipe.backends.base import Backend
 from gipipe.backends.passes import Pass, PassGraph, PassGraphError
 from gipipe.backends.registry import get_backend
-from gipipe.effects import EFFECTS, EffectPlan
+from gipipe.scene.effects import EFFECTS, EffectPlan
 from gipipe.scene import load_stage
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -11,14 +11,14 @@ import pytest
 import gipipe  # noqa: F401
 from gipipe.backends.probeview import ProbeView
 from gipipe.errors import GipipeError
-from gipipe.preview import (PROBE_DISPLAY_WHITE, PROBE_RADIUS_SPACINGS, _srgb_bytes,
+from gipipe.cli.preview import (PROBE_DISPLAY_WHITE, PROBE_RADIUS_SPACINGS, _srgb_bytes,
                             classify_triangles, probe_glyphs, unit_sphere)
 from gipipe.scene import load_stage
 
 from conftest import ROOT, registered_backends
 
 TWO_ROOMS = ROOT / "stages" / "two_rooms.usda"
-Y00, Y1 = 0.282095, 0.488603        # gipipe.lights' band-0 and band-1 constants
+Y00, Y1 = 0.282095, 0.488603        # gipipe.scene.lights' band-0 and band-1 constants
 
 
 def _sh(constant, x_slope=0.0):
@@ -124,7 +124,7 @@ def _pixels(path, width, height):
 
 
 def test_the_preview_draws_green_probes_and_red_crosses(tmp_path):
-    from gipipe.preview import preview_stage
+    from gipipe.cli.preview import preview_stage
 
     xs, ys, zs = np.linspace(-1.75, 1.75, 8), np.linspace(0.3, 2.2, 5), np.linspace(-1.2, 1.2, 6)
     positions = np.array([(x, y, z) for z in zs for y in ys for x in xs])

@@ -21,7 +21,7 @@ import pytest
 
 import gipipe  # noqa: F401  (before mitsuba)
 from gipipe.backends.registry import get_backend
-from gipipe.effects import EffectPlan
+from gipipe.scene.effects import EffectPlan
 from gipipe.errors import SettingsError
 from gipipe.scene import load_stage
 

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 import gipipe  # noqa: F401  (before anything that may import drjit)
-from gipipe.effects import EffectPlan
+from gipipe.scene.effects import EffectPlan
 from gipipe.errors import BackendUnavailable, SettingsError
 from gipipe.scene import load_stage
 
@@ -308,7 +308,7 @@ def test_dome_light_is_ambient_radiance_times_albedo(backend, tmp_path):
 
 def test_cornell_box_direct_agrees_with_the_reference(backend, tmp_path):
     """Raster direct against ``reference`` direct: mean ratio within 2 %, relMSE <= 0.01."""
-    from gipipe.metrics import relmse
+    from gipipe.scoring.metrics import relmse
 
     try:
         reference = get_backend("reference")

@@ -9,7 +9,7 @@ AO (1 = unoccluded, cosine-weighted, rays of length R):
     parallel planes, gap h          (h / R)^2 away from the edges (0.25 for R = 2h)
 Each is judged on the mean over the pixels that see the case, within 3 standard errors taken
 from the reference's own variance layer (sqrt(sum var) / n). Expected values per pixel are
-averaged over 8x8 sub-pixel rays (the reference's box filter) from `gipipe.camera.Camera`.
+averaged over 8x8 sub-pixel rays (the reference's box filter) from `gipipe.scene.camera.Camera`.
 
 Radiance: a closed box of albedo rho emitting Le everywhere gives Le / (1 - rho) (within 1%;
 8 bounces truncate rho^10 = 0.1% at rho = 0.5); a DistantLight on a Lambertian plane gives

@@ -191,7 +191,7 @@ def test_gate_fails_a_reference_with_non_finite_values(tmp_path, cli):
     (``biased-reference``), whatever its images: nothing scored against it holds. (Scoring a
     stage whose squared samples overflow, as above, fails in the metrics: the zeroed pixels'
     error overflows float32 too; so the run here is the table such a score writes.)"""
-    from gipipe.gate import gate_folder, write_folder_baseline
+    from gipipe.scoring.gate import gate_folder, write_folder_baseline
     from gipipe.io.csv import write_metrics
 
     row = {"stage": "hot", "backend": "reference-noise", "preset": "default", "aov": "beauty",

@@ -116,7 +116,7 @@ def test_unknown_pixel_sampling_is_refused(half_plane, cli, tmp_path):
 
 
 def test_score_renders_its_references_at_the_pixel_centre(half_plane, tmp_path):
-    from gipipe.score import ScoreOptions, StageJobs
+    from gipipe.scoring.score import ScoreOptions, StageJobs
 
     stage_path = tmp_path / "half_plane.usda"     # only named: the scene is already loaded
     jobs = StageJobs(stage_path, ScoreOptions(out=tmp_path), scene=half_plane)

@@ -1,5 +1,5 @@
 """Scene -> Mitsuba translation: the frame, the meshes, the lights, and a sensor that lines up
-pixel for pixel with `gipipe.camera.Camera` (tolerances: float32 ray directions, 1e-5)."""
+pixel for pixel with `gipipe.scene.camera.Camera` (tolerances: float32 ray directions, 1e-5)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import gipipe  # noqa: F401  (before mitsuba: points drjit at a usable LLVM)
-from gipipe.camera import Camera
+from gipipe.scene.camera import Camera
 from gipipe.scene import load_stage
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -24,7 +24,7 @@ from gipipe.cli import main
 from gipipe.io.csv import read_metrics
 from gipipe.io.exr import read_layers
 from gipipe.io.outputs import output_dir
-from gipipe.score import NOISE_BACKEND, REFERENCE
+from gipipe.scoring.score import NOISE_BACKEND, REFERENCE
 
 ROOT = Path(__file__).resolve().parents[1]
 STAGE = ROOT / "stages" / "cornell_box.usda"   # every AOV, radiance (HDR) and AO
@@ -341,7 +341,7 @@ def test_report_files_reference_nothing_outside_the_folder(report_dir):
 def test_side_files_hold_the_exr_pixels(report_dir):
     import json
 
-    from gipipe.report import decode_pixels
+    from gipipe.scoring.report import decode_pixels
 
     side = report_dir / "report" / "img" / STAGE.stem / REFERENCE / "default" / "beauty.js"
     key, payload = re.match(r"gipipeReport\.loaded\((\"[^\"]+\"), (.*)\);\n$",
@@ -354,9 +354,9 @@ def test_side_files_hold_the_exr_pixels(report_dir):
 
 def test_wide_values_are_stored_as_float32_and_non_finite_ones_refused():
     from gipipe.errors import GipipeError
-    from gipipe.report import encode_pixels
+    from gipipe.scoring.report import encode_pixels
 
-    from gipipe.report import decode_pixels
+    from gipipe.scoring.report import decode_pixels
 
     wide = np.array([[1.0e5, -3.0], [0.1, 7.0e-8]], np.float32)
     assert encode_pixels(wide)["dtype"] == "f4"

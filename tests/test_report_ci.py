@@ -15,9 +15,9 @@ import pytest
 
 import gipipe
 from gipipe.backends.registry import available_backends
-from gipipe.ci_outputs import write_junit, write_summary
+from gipipe.scoring.ci_outputs import write_junit, write_summary
 from gipipe.errors import GipipeError
-from gipipe.gate import Finding, GateReport
+from gipipe.scoring.gate import Finding, GateReport
 from gipipe.io.csv import read_metrics, write_metrics
 
 ROOT = Path(__file__).resolve().parents[1]

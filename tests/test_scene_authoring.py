@@ -130,7 +130,7 @@ def _read_png(path):
 
 
 def test_preview_draws_geometry_frustum_lights_and_highlights(usda, cli, tmp_path):
-    from gipipe.preview import BACK_FACING_RGB, classify_triangles
+    from gipipe.cli.preview import BACK_FACING_RGB, classify_triangles
 
     path = usda(SCENE)
     out = tmp_path / "preview.png"
@@ -154,7 +154,7 @@ def test_preview_draws_geometry_frustum_lights_and_highlights(usda, cli, tmp_pat
 def test_flipped_normals_are_detected():
     from types import SimpleNamespace
 
-    from gipipe.preview import classify_triangles
+    from gipipe.cli.preview import classify_triangles
 
     positions = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]] * 2, float)
     normals = np.array([[0, 0, 1]] * 3 + [[0, 0, -1]] * 3, np.float32)
@@ -208,7 +208,7 @@ FRAMED = {"box": BOX, "floor and wall": SCENE.split('def Camera "Other"')[0]}
 
 def _coverage(layer, resolution):
     """(h, w) bool: the pixels that see geometry, from the GL geometry pass (real render)."""
-    from gipipe.regions import geometry_regions
+    from gipipe.scoring.regions import geometry_regions
 
     found = geometry_regions(load_stage(layer, resolution=resolution))
     if found is None:

@@ -279,7 +279,7 @@ def _rotation(axis, degrees) -> np.ndarray:
 def test_camera_frame_is_usd_cores_frustum_and_names_what_it_drops(distortion, expect):
     """The rigid frame equals GfFrustum's position and rotation for uniform, non-uniform, sheared
     and mirrored camera matrices; only the uniform scale passes without a note."""
-    from gipipe.camera import camera_frame
+    from gipipe.scene.camera import camera_frame
 
     m = np.eye(4)
     m[:3, :3] = _rotation((1, 2, 3), 37.0) @ distortion

@@ -1,4 +1,4 @@
-"""gipipe's codeless USD API schema (`gipipe.schema`): the shipped files are what the setting
+"""gipipe's codeless USD API schema (`gipipe.backends.schema`): the shipped files are what the setting
 declarations give, usd-core knows every attribute's type, fallback and doc, other USD processes
 find it through ``gipipe schema-path``, and ``configure`` applies it without changing what
 gipipe reads."""
@@ -15,15 +15,15 @@ import pytest
 
 from gipipe.backends.base import Declaration, camel_case
 from gipipe.backends.registry import available_backends, get_backend
-from gipipe.schema import (API_NAME, SCHEMA_DIR, generated_schema_text, plug_info_text,
+from gipipe.backends.schema import (API_NAME, SCHEMA_DIR, generated_schema_text, plug_info_text,
                            schema_attributes)
 
 
 def test_shipped_files_are_what_the_declarations_give():
     assert (SCHEMA_DIR / "plugInfo.json").read_text() == plug_info_text(), \
-        "gipipe/usd_schema/plugInfo.json is out of date: run scripts/usd_schema.py"
+        "gipipe/backends/usd_schema/plugInfo.json is out of date: run scripts/usd_schema.py"
     assert (SCHEMA_DIR / "generatedSchema.usda").read_text() == generated_schema_text(), \
-        "gipipe/usd_schema/generatedSchema.usda is out of date: run scripts/usd_schema.py"
+        "gipipe/backends/usd_schema/generatedSchema.usda is out of date: run scripts/usd_schema.py"
 
 
 def _definition():

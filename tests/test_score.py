@@ -16,15 +16,15 @@ import pytest
 
 import gipipe  # noqa: F401
 import gipipe.errors
-from gipipe import metrics as M
+from gipipe.scoring import metrics as M
 from gipipe.backends.registry import available_backends
 from gipipe.cli import main
 from gipipe.io.csv import read_metrics
 from gipipe.io.exr import read_layers
 from gipipe.io.outputs import output_dir
 from gipipe.jobs import job_paths
-from gipipe.regions import depth_for_edges
-from gipipe.score import NOISE_BACKEND, PSNR_CAP_DB, expand_stages, mark_resolved
+from gipipe.scoring.regions import depth_for_edges
+from gipipe.scoring.score import NOISE_BACKEND, PSNR_CAP_DB, expand_stages, mark_resolved
 from gipipe.scene import load_stage
 
 from conftest import registered_backends
@@ -187,7 +187,7 @@ def test_rankings_csv_decides_every_pair_once(scored):
     import csv
 
     from gipipe.io.rankings import COLUMNS as RANKINGS_COLUMNS
-    from gipipe.score import ranking_lines
+    from gipipe.scoring.score import ranking_lines
 
     out, rows, backends = scored
     with open(out / "rankings.csv", newline="") as handle:
@@ -407,7 +407,7 @@ def test_sweep_plot_names_every_point_without_overlap_and_states_the_reference_s
     import matplotlib.pyplot as plt
 
     from gipipe.io.pareto import read_pareto
-    from gipipe.sweep import PLOT_METRICS, pareto_figure
+    from gipipe.scoring.sweep import PLOT_METRICS, pareto_figure
 
     out, backend = swept
     points = [p for p in read_pareto(out / "pareto.csv") if p["metric"] in PLOT_METRICS]
@@ -438,7 +438,7 @@ def test_pareto_plot_shows_a_bake_beside_its_per_frame_cost(tmp_path):
     the legend with the bake's seconds; runs without a bake draw none."""
     import matplotlib.pyplot as plt
 
-    from gipipe.sweep import PLOT_METRICS, duration_text, pareto_figure, pareto_points
+    from gipipe.scoring.sweep import PLOT_METRICS, duration_text, pareto_figure, pareto_points
 
     # wall_foot asks for AO: the backends with a low preset that produce it.
     backends = registered_backends(lambda b: "low" in b.presets and "ao" in b.effects)
@@ -606,7 +606,7 @@ def test_diffuse_only_backends_are_scored_against_a_diffuse_reference(usda, tmp_
     # The metal panel is what the Lambertian backend lacks: against the diffuse reference its
     # direct error is a small fraction of the error against the principled one.
     assert _direct_relmse(matched, backend) < 0.1 * _direct_relmse(unmatched, backend)
-    from gipipe.report import build_report
+    from gipipe.scoring.report import build_report
 
     build_report(tmp_path / "match")   # the page shows each stage's notes from its data file
     assert "materials=diffuse reference" in (tmp_path / "match" / "report" / "data.js").read_text()
@@ -630,16 +630,16 @@ def test_an_ao_only_score_of_a_glossy_stage_renders_the_reference_and_its_twin_o
         usda, tmp_path, monkeypatch):
     """AO reads no material: a metal panel without light (an AO-only plan) needs no
     materials=diffuse reference; the reference and its noise twin are rendered once each."""
-    import gipipe.score
+    import gipipe.scoring.score
 
-    real, renders = gipipe.score.render_scene, []
+    real, renders = gipipe.scoring.score.render_scene, []
 
     def counting(scene, backend, preset="default", **kwargs):
         if backend == "reference":
             renders.append(preset)
         return real(scene, backend, preset, **kwargs)
 
-    monkeypatch.setattr(gipipe.score, "render_scene", counting)
+    monkeypatch.setattr(gipipe.scoring.score, "render_scene", counting)
     stage = _panel_stage(usda, metallic=1.0, roughness=0.3, light="")
     assert load_stage(stage).effects.requested == {"ao"}
     code = main(["score", str(stage), "--backends", _realtime_backends()[0], "--resolution",
@@ -666,7 +666,7 @@ def test_two_rooms_scores_the_leak_of_every_backend_with_indirect_light(tmp_path
     from gipipe.backends.base import RenderResult
     from gipipe.render import read_result
     from gipipe.io.regions import read_regions
-    from gipipe.score import leak_rows
+    from gipipe.scoring.score import leak_rows
 
     # The screen-space ones: cheap (the bake's lightmaps of these rooms take half a minute).
     indirect = registered_backends(lambda b: b.screen_space and "indirect" in b.effects)
@@ -702,7 +702,7 @@ def test_two_rooms_scores_the_leak_of_every_backend_with_indirect_light(tmp_path
 def test_run_score_with_a_scheduler_and_no_executor_refuses_before_any_work(tmp_path):
     """`run_score` imports no executor: a caller naming a scheduler passes the one it wants
     (the CLI: `gipipe.distributed.run_on_cluster`), or nothing runs and nothing is written."""
-    from gipipe.score import ScoreOptions, run_score
+    from gipipe.scoring.score import ScoreOptions, run_score
 
     out = tmp_path / "out"
     with pytest.raises(ValueError, match="executor"):

@@ -18,7 +18,7 @@ import pytest
 from gipipe.backends.base import (AOV_UNITS, Backend, RenderResult, Settings, ao_radius_setting,
                                   camel_case, resolve_ao_radius, setting, settings_markdown)
 from gipipe.backends.registry import get_backend
-from gipipe.effects import EffectPlan
+from gipipe.scene.effects import EffectPlan
 from gipipe.errors import GipipeError, SettingsError, StageError
 from gipipe.scene import load_stage
 

@@ -164,7 +164,7 @@ def test_what_animates_shadows(tmp_path):
 
 def shares_raster_maps(cls) -> bool:
     """A backend whose light is raster's (`shade_direct`): it schedules the static map pass."""
-    from gipipe.effects import EffectPlan
+    from gipipe.scene.effects import EffectPlan
 
     backend = cls()
     scene = frame(STAGES / "cornell_box.usda", None)

@@ -236,7 +236,7 @@ def _score(out, stage, frames, backends=("gtao",), resolution=(24, 18), preset=N
 
     from rich.console import Console
 
-    from gipipe.score import ScoreOptions, run_score
+    from gipipe.scoring.score import ScoreOptions, run_score
 
     return run_score([stage], ScoreOptions(out=out, backends=backends, resolution=resolution,
                                            spp=4, flip=False, frames=frames, preset=preset),
@@ -309,7 +309,7 @@ def test_score_of_a_camera_path_resumes_to_the_same_csv(tmp_path):
     # The report: the shot's per-frame series (error per frame, flicker from the 2nd frame on)
     # and its tables over the mean of the frames.
     from gipipe.io.csv import read_metrics
-    from gipipe.report import report_data
+    from gipipe.scoring.report import report_data
 
     data = report_data(tmp_path, read_metrics(tmp_path / "metrics.csv"))
     (stage,) = data["stages"]
@@ -332,7 +332,7 @@ def test_merge_keeps_the_other_stages_rows_and_the_report_shows_both(tmp_path, c
     scored again replaces its own), and the report holds both stages, the shot with its frames."""
     pytest.importorskip("moderngl")
     from gipipe.io.csv import read_metrics
-    from gipipe.report import read_rankings, report_data
+    from gipipe.scoring.report import read_rankings, report_data
 
     code, _, err = cli("score", ROOT / "stages" / "cornell_box.usda", "--backends", "gtao,ssao",
                        "--resolution", "24x18", "--spp", "4", "--no-flip", "--out", tmp_path)

@@ -18,7 +18,7 @@ import pytest
 import thesis_numpy as tn   # beside this file: the numpy side of the thesis checks
 
 from gipipe.backends.registry import get_backend
-from gipipe.effects import EffectPlan
+from gipipe.scene.effects import EffectPlan
 from gipipe.errors import SettingsError
 from gipipe.render import render_scene
 from gipipe.scene import load_stage

@@ -1,4 +1,4 @@
-"""The flicker metric (`gipipe.temporal`) on real rendered frames.
+"""The flicker metric (`gipipe.scoring.temporal`) on real rendered frames.
 
 Known answers:
 - reprojection: with a static camera it is the identity on every surface pixel; along the
@@ -26,7 +26,7 @@ from gipipe.scene import load_stage
 pytest.importorskip("moderngl")
 
 from gipipe.render import render_scene  # noqa: E402
-from gipipe.temporal import Flicker, frame_geometry, reproject, shot_flicker  # noqa: E402
+from gipipe.scoring.temporal import Flicker, frame_geometry, reproject, shot_flicker  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 WALK = ROOT / "stages" / "hallway_walk.usda"

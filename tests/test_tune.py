@@ -137,7 +137,7 @@ def test_preset_file_errors_in_score_and_sweep(tmp_path, cli):
 # --------------------------------------------------------------------------------------------
 
 def test_neighbours_step_to_the_next_values_and_half_way():
-    from gipipe.tune import Knob
+    from gipipe.scoring.tune import Knob
 
     slices = Knob("slices", (1, 2, 3, 5, 9))
     assert slices.neighbours(3) == [2, 5]
@@ -151,7 +151,7 @@ def test_neighbours_step_to_the_next_values_and_half_way():
 
 def test_every_tunable_backend_declares_values_its_settings_accept():
     from gipipe.backends.registry import get_backend
-    from gipipe.tune import search_space
+    from gipipe.scoring.tune import search_space
 
     for name in TUNABLE:
         settings = get_backend(name).Settings
@@ -165,7 +165,7 @@ def test_the_search_space_is_what_the_settings_declare():
     """Every field declared with ``tune=`` is a knob with those values, ``cost=True`` ones are
     the grid's and come first; nothing else is tuned."""
     from gipipe.backends.registry import get_backend
-    from gipipe.tune import search_space
+    from gipipe.scoring.tune import search_space
 
     assert TUNABLE
     for name in TUNABLE:
@@ -238,7 +238,7 @@ def tuned(tmp_path_factory):
     """Each tunable backend tuned cheaply on the Cornell box: every tuned field (so the built-in
     presets seed the search, which --fields would leave out where they change other fields),
     at most 30 settings."""
-    from gipipe.tune import TuneOptions, run_tune
+    from gipipe.scoring.tune import TuneOptions, run_tune
 
     results = {}
     for name in TUNABLE:
@@ -305,7 +305,7 @@ def test_score_with_the_tuned_file_reproduces_its_error(tuned, tmp_path, cli):
 
 @pytest.mark.slow
 def test_check_scores_the_tuned_preset_on_held_out_stages_and_a_rerun_resumes(tmp_path):
-    from gipipe.tune import TuneOptions, print_tune, run_tune
+    from gipipe.scoring.tune import TuneOptions, print_tune, run_tune
 
     options = TuneOptions(out=tmp_path, backend="gtao", fields=("slices",), max_evals=8,
                           resolution=(24, 24), spp=16, check=(HALLWAY,))
@@ -359,7 +359,7 @@ def test_tune_command_writes_a_preset_file_and_prints_its_tables(tmp_path, cli):
 @pytest.fixture(scope="module")
 def tuned_shot(tmp_path_factory):
     """GTAO's slices tuned on three frames of the walk, at 24x18 with a 16-spp reference."""
-    from gipipe.tune import TuneOptions, run_tune
+    from gipipe.scoring.tune import TuneOptions, run_tune
 
     options = TuneOptions(out=tmp_path_factory.mktemp("tune-shot"), backend="gtao",
                           fields=("slices",), max_evals=4, resolution=(24, 18), spp=16,
@@ -371,7 +371,7 @@ def tuned_shot(tmp_path_factory):
 def test_a_shot_is_tuned_on_its_mean_error_with_its_flicker_reported(tuned_shot):
     """Each setting's error is the shot's ``mean`` row of metrics.csv (its SE the frames'
     combined), its flicker the ``shot`` flicker row; tune.csv and ladder.csv carry both."""
-    from gipipe.tune import TRIALS_DIR
+    from gipipe.scoring.tune import TRIALS_DIR
 
     options, result = tuned_shot
     rows = read_csv(options.out / TRIALS_DIR / "metrics.csv")
@@ -401,7 +401,7 @@ def test_a_shot_is_tuned_on_its_mean_error_with_its_flicker_reported(tuned_shot)
 def test_max_flicker_rules_settings_out_and_never_chooses_one_over_it(tuned_shot):
     """Rerun (every job recorded) with a limit that only the steadiest setting meets: it is
     chosen, and every other is ``over flicker``; below every setting, one line."""
-    from gipipe.tune import TuneError, run_tune
+    from gipipe.scoring.tune import TuneError, run_tune
 
     options, first = tuned_shot
     steadiest = min(first.trials, key=lambda t: t.flicker)
@@ -419,7 +419,7 @@ def test_fields_tunes_only_those_fields_in_every_backend(tmp_path):
     and the tuned preset, differ from the defaults in those fields only (the search used to
     seed its grid with every built-in preset, and chose one that changed nine other fields)."""
     from gipipe.presets import load_preset_file
-    from gipipe.tune import TuneOptions, run_tune, search_space
+    from gipipe.scoring.tune import TuneOptions, run_tune, search_space
 
     for name in TUNABLE:
         fields = tuple(search_space(name))[:2]

@@ -15,7 +15,7 @@ import pytest
 import gipipe  # noqa: F401
 from gipipe.backends.registry import available_backends, get_backend
 from gipipe.io.csv import read_metrics
-from gipipe.score import (UNTIL_START_SPP, ScoreOptions, pair_decided, run_score)
+from gipipe.scoring.score import (UNTIL_START_SPP, ScoreOptions, pair_decided, run_score)
 
 ROOT = Path(__file__).resolve().parents[1]
 STAGE = ROOT / "stages" / "wall_foot.usda"      # AO only: every AO backend, a seconds-long bake
@@ -201,7 +201,7 @@ def test_bad_until_resolved_flags_are_one_line_and_exit_2(cli, tmp_path, flags, 
 
 
 def test_sweep_runs_the_loop_over_every_preset(tmp_path, monkeypatch):
-    from gipipe.sweep import run_sweep
+    from gipipe.scoring.sweep import run_sweep
 
     monkeypatch.setenv("GIPIPE_CACHE", str(tmp_path / "cache"))
     gl = tuple(n for n in _ao_backends() if n != "bake")   # deterministic, fast

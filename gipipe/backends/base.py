@@ -16,7 +16,7 @@ settings. `Backend.render` is the template every caller goes through: it prunes 
 plan, resolves the AO radius (`resolve_ao_radius`), and gives the result its preset's name,
 the units of `AOV_UNITS` and a finiteness check, once for every backend.
 
-AOV contract (identical in every backend; `gipipe.effects.AO_DEFINITION` is its one owner):
+AOV contract (identical in every backend; `gipipe.scene.effects.AO_DEFINITION` is its one owner):
     ao        (h, w)    1 = unoccluded; cosine-weighted hemisphere visibility about the mesh's
                         shading normal (a normal map tilts the light's shading, not AO), rays
                         bounded by the stage's ``gipipe:ao:radius`` (world units).
@@ -27,21 +27,21 @@ AOV contract (identical in every backend; `gipipe.effects.AO_DEFINITION` is its 
                         Emission is always part of it, whether or not the plan asks for the
                         ``emission`` AOV (as a path tracer's beauty has it).
 Images are row 0 = top, column 0 = left, pixel (i, j) centred at (i + 0.5, j + 0.5) on the
-camera window (`gipipe.camera.Camera`).
+camera window (`gipipe.scene.camera.Camera`).
 
 Conventions every backend keeps (the one place they are written; tests/test_conventions.py
 checks each in every registered backend):
 
 Background. Where the camera ray hits nothing: ao = 1 (nothing occludes), direct = indirect =
-    0, emission = beauty = the dome's radiance (`gipipe.lights.dome_radiance`; 0 without a
-    DomeLight; along the ray, `gipipe.lights.dome_background`, for a textured dome).
+    0, emission = beauty = the dome's radiance (`gipipe.scene.lights.dome_radiance`; 0 without a
+    DomeLight; along the ray, `gipipe.scene.lights.dome_background`, for a textured dome).
 Light shapes. A sphere, rect or disk light is a real emitter in the scene: the camera sees it
     with its radiance in ``emission`` (rect and disk from their front only, the side they emit
-    to, `gipipe.lights`; seen from behind they are black), it is black as a receiver (albedo 0:
+    to, `gipipe.scene.lights`; seen from behind they are black), it is black as a receiver (albedo 0:
     direct = indirect = 0 on it), and it occludes like any geometry: shadows of the other lights
     and AO rays (not its own light). Its AO is that of any surface. Mitsuba's sphere /
     rectangle / disk shapes give this in the reference and the bake; the GL G-buffer draws
-    `gipipe.lightshapes` triangles. Point and distant lights have no shape.
+    `gipipe.scene.lightshapes` triangles. Point and distant lights have no shape.
 Back faces. A face seen from behind is shaded about its normal turned towards the viewer. On a
     single-sided mesh (``doubleSided = false``, USD's default) it reflects nothing and emits
     nothing (direct = indirect = emission = 0, as Mitsuba's one-sided BSDFs and emitters) but
@@ -72,7 +72,7 @@ SCALAR_AOVS = frozenset({"ao"})
 
 # The unit of every AOV, written here only: `Backend.render` stamps them on each result, so a
 # backend adds its images without units. AO is a fraction of the hemisphere (dimensionless);
-# radiance is per steradian and per square stage unit (`gipipe.lights`).
+# radiance is per steradian and per square stage unit (`gipipe.scene.lights`).
 RADIANCE_UNIT = "W/(sr unit^2)"
 AOV_UNITS = {"ao": "1", "direct": RADIANCE_UNIT, "indirect": RADIANCE_UNIT,
              "emission": RADIANCE_UNIT, "beauty": RADIANCE_UNIT, "bent_normal": "1"}
@@ -650,7 +650,7 @@ class Backend:
     presets: ClassVar[dict[str, dict[str, Any]]] = {"default": {}}
     effects: ClassVar[frozenset[str]] = frozenset()  # effects it can produce
     # "principled": shades materials as authored (metallic, roughness); "diffuse": every
-    # material Lambertian, so `gipipe.score` compares it with a materials=diffuse reference.
+    # material Lambertian, so `gipipe.scoring.score` compares it with a materials=diffuse reference.
     shading: ClassVar[str] = "principled"
     monte_carlo: ClassVar[bool] = False   # a Monte Carlo estimate, noisy with a known variance
     screen_space: ClassVar[bool] = False  # sees only what the camera's G-buffer holds

@@ -8,8 +8,8 @@ backend, preset            who produced the image (``reference-noise``: the refe
 aov                        ``ao``, ``direct``, ``indirect``, ``emission``, ``beauty``
 region                     ``all`` pixels, ``surfaces`` (no background, emitter or light shape),
                            ``edges`` (a band around depth discontinuities), or ``dark`` (the
-                           ``leak`` rows: surfaces the reference sees dark, `gipipe.metrics`)
-metric, value              see `gipipe.metrics` (value is a float; never NaN/Inf in a score);
+                           ``leak`` rows: surfaces the reference sees dark, `gipipe.scoring.metrics`)
+metric, value              see `gipipe.scoring.metrics` (value is a float; never NaN/Inf in a score);
                            ``mse_debiased``, ``mse_stderr``: MSE minus the reference's noise,
                            and its standard error
 time_ms                    the backend's per-frame render time, ms (without any bake)
@@ -30,7 +30,7 @@ schema                     `SCHEMA` of the file (3 adds ``frame`` and the flicke
                            region ``surfaces``, the debiased MSE rows, noise_band and this
                            column; 1 had none of them)
 reference_materials        ``diffuse`` or ``principled``: the materials of the reference the row
-                           was scored against (`gipipe.score`, Materials)
+                           was scored against (`gipipe.scoring.score`, Materials)
 frame                      a shot's frame label (``f0003``, `gipipe.shot.frame_label`), or the
                            shot's aggregates over its frames: ``mean`` and ``worst``; flicker
                            rows (metrics ``flicker``, ``flicker_floor``) carry the later frame

@@ -1,5 +1,5 @@
 """``DIR/rankings.csv``: the score's paired rankings, one row per (stage, frame, aov, region,
-pair of runs). `gipipe.score` computes the rows; this module writes and reads the file.
+pair of runs). `gipipe.scoring.score` computes the rows; this module writes and reads the file.
 Every column and its meaning: docs/scoring.md, "`rankings.csv`" (`COLUMNS` is the header).
 
 Written atomically (`gipipe.io.atomic`), floats as ``repr``, sorted by pair. Reading parses

@@ -1,5 +1,5 @@
 """``DIR/<stage>/regions.exr`` (a shot's frame: ``regions_<frame>.exr``): the region masks a
-score measured over (`gipipe.regions`), one 0/1 layer per region (``surfaces``, ``edges``,
+score measured over (`gipipe.scoring.regions`), one 0/1 layer per region (``surfaces``, ``edges``,
 ``dark``, ...) and the edge band's width in ``gipipe:edge_band_px``. The folder gate and tune
 read them back rather than rendering the geometry again.
 """

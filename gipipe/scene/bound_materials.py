@@ -55,9 +55,9 @@ class _MaterialBinding:
         """Index of the material ``index`` with its UsdPrimvarReader inputs read on ``prim``
         (constant, or averaged with a warning when it varies; inherited from an ancestor as
         constant primvars are). Meshes with equal values share one material."""
-        # here, not at the top: gipipe.materials imports gipipe.scene.model, whose package
+        # here, not at the top: gipipe.scene.materials imports gipipe.scene.model, whose package
         # (gipipe.scene) imports this module first
-        from gipipe.materials import apply_primvar_inputs
+        from gipipe.scene.materials import apply_primvar_inputs
 
         base = self.materials[index]
         api = UsdGeom.PrimvarsAPI(prim)
@@ -109,8 +109,8 @@ class _MaterialBinding:
         return name
 
     def _read_material(self, material) -> Material:
-        # here, not at the top: gipipe.materials imports gipipe.scene.model, whose package
+        # here, not at the top: gipipe.scene.materials imports gipipe.scene.model, whose package
         # (gipipe.scene) imports this module first
-        from gipipe.materials import read_preview_surface
+        from gipipe.scene.materials import read_preview_surface
 
         return read_preview_surface(material, self.time, self.file, self.warnings)

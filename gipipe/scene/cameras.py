@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING
 
 from pxr import UsdGeom
 
-from gipipe.camera import Camera, aperture_window, camera_frame, conform_window
+from gipipe.scene.camera import Camera, aperture_window, camera_frame, conform_window
 from gipipe.errors import StageError
 from gipipe.scene.geometry import _check_transform, _gf_matrix
 

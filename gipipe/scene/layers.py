@@ -12,7 +12,7 @@ from pathlib import Path
 from pxr import Ar, Sdf, Tf, Usd
 
 from gipipe.errors import GipipeError, StageError
-from gipipe.materialx import is_mtlx, translate_mtlx_arcs
+from gipipe.scene.materialx import is_mtlx, translate_mtlx_arcs
 
 
 @contextlib.contextmanager
@@ -68,7 +68,7 @@ def _preflight_layers(root: Path) -> list:
     `Usd.Stage.Open` reuse them from the layer registry, so nothing is parsed twice. A layer
     that does not parse, or an asset path that does not resolve to an existing file, is left for
     composition to report. References and payloads to ``.mtlx`` documents are pointed at their
-    translation to USD first (`gipipe.materialx`), since usd-core has no MaterialX plugin. Asset path expressions (backquoted) are evaluated with the root
+    translation to USD first (`gipipe.scene.materialx`), since usd-core has no MaterialX plugin. Asset path expressions (backquoted) are evaluated with the root
     layer's ``expressionVariables``, as composition does for the root layer stack.
     """
     held, seen, todo = [], set(), [str(root)]

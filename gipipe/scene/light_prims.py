@@ -1,4 +1,4 @@
-"""UsdLux light prims -> `Light` records (the radiometric conversion is `gipipe.lights`)."""
+"""UsdLux light prims -> `Light` records (the radiometric conversion is `gipipe.scene.lights`)."""
 from __future__ import annotations
 
 import dataclasses
@@ -8,7 +8,7 @@ import numpy as np
 from pxr import UsdGeom, UsdLux
 
 from gipipe.errors import StageError
-from gipipe.lights import Light, LightInputs, radiometric
+from gipipe.scene.lights import Light, LightInputs, radiometric
 
 
 def _with_radiometry(shape: Light, inputs: LightInputs) -> Light:
@@ -97,7 +97,7 @@ class _LightPrims:
         """A RectLight with its ``inputs:texture:file`` (UsdLux: the texture modulates the
         emitted colour, st (0, 0) at the light's local (-width/2, -height/2), s along +X, t
         along +Y). The record keeps the texture divided by its mean and the radiance times that
-        mean (`gipipe.lights.Light`): backends that sample it get the texture exactly, those that
+        mean (`gipipe.scene.lights.Light`): backends that sample it get the texture exactly, those that
         cannot get the rectangle's mean radiance."""
         resolved = self._light_texture_file(prim, path, "RectLight")
         if resolved is None:
@@ -123,16 +123,16 @@ class _LightPrims:
 
     def _light_texture_rgb(self, resolved: str, path: str) -> np.ndarray:
         """(h, w, 3) float64 linear, >= 0, of a light's texture file (grey ones repeated)."""
-        # here, not at the top: gipipe.materials imports gipipe.scene.model, whose package
+        # here, not at the top: gipipe.scene.materials imports gipipe.scene.model, whose package
         # (gipipe.scene) imports this module first
-        from gipipe.materials import read_texture_file
+        from gipipe.scene.materials import read_texture_file
 
         image = read_texture_file(resolved, "auto", self.file, path)
         rgb = image[..., :3] if image.shape[2] >= 3 else np.repeat(image[..., :1], 3, axis=2)
         return np.clip(np.asarray(rgb, np.float64), 0.0, None)
 
     def _dome(self, prim, path: str, inputs: LightInputs, xf: np.ndarray) -> Light:
-        """A DomeLight (or DomeLight_1) and its lat-long texture (gipipe.lights, module doc)."""
+        """A DomeLight (or DomeLight_1) and its lat-long texture (gipipe.scene.lights, module doc)."""
         frame = xf[:3, :3] / np.linalg.norm(xf[:3, :3], axis=0)   # rotation only
         pole = prim.GetAttribute("poleAxis").Get(self.time) if prim.IsA(UsdLux.DomeLight_1) \
             else None

@@ -16,8 +16,8 @@ import numpy as np
 from pxr import Tf, Usd, UsdGeom, UsdLux, UsdShade
 
 from gipipe.errors import StageError
-from gipipe.lights import Light
-from gipipe.materialx import translation_notes
+from gipipe.scene.lights import Light
+from gipipe.scene.materialx import translation_notes
 from gipipe.scene.bound_materials import _MaterialBinding
 from gipipe.scene.cameras import _choose_camera, _make_camera
 from gipipe.scene.geometry import GPRIM_TYPES, _check_transform, _gf_matrix

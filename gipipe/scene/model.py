@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from gipipe.camera import Camera
-from gipipe.effects import EffectPlan
-from gipipe.lights import Light
+from gipipe.scene.camera import Camera
+from gipipe.scene.effects import EffectPlan
+from gipipe.scene.lights import Light
 from gipipe.scene.world import Triangles, _flatten  # noqa: F401  (Triangles: re-exported)
 
 

@@ -12,8 +12,8 @@ from pathlib import Path
 
 from pxr import UsdGeom, UsdRender
 
-from gipipe.camera import CONFORM_POLICIES
-from gipipe.effects import (DEFAULT_AO_RADIUS_FRACTION, EFFECTS, EffectPlan, infer_effects,
+from gipipe.scene.camera import CONFORM_POLICIES
+from gipipe.scene.effects import (DEFAULT_AO_RADIUS_FRACTION, EFFECTS, EffectPlan, infer_effects,
                             parse_effects)
 from gipipe.errors import StageError
 from gipipe.scene.model import StageSettings
@@ -87,7 +87,7 @@ def _read_settings(attributes: dict, rs_path: str | None, diagonal: float,
 
 def _effect_plan(settings: StageSettings, lights: list, file: Path) -> EffectPlan:
     """The effects to simulate: ``gipipe:effects`` when authored, else inferred from the lights
-    (`gipipe.effects.infer_effects`)."""
+    (`gipipe.scene.effects.infer_effects`)."""
     attributes = settings.attributes
     if "gipipe:effects" in attributes:
         requested = parse_effects(attributes["gipipe:effects"], str(file), settings.prim)

@@ -1,6 +1,6 @@
 """The G-buffer every GL backend starts from, shared by all of them.
 
-`render_gbuffer` rasterises the scene once through `gipipe.camera.Camera`'s window, so pixel
+`render_gbuffer` rasterises the scene once through `gipipe.scene.camera.Camera`'s window, so pixel
 (i, j) of every target is the camera's pixel (i, j) (row 0 = top after `GBuffer.read`; the GL
 textures themselves are bottom-up). Targets, all float32:
 
@@ -20,12 +20,12 @@ textures themselves are bottom-up). Targets, all float32:
                        emitters); the dome's radiance on the background (`dome_radiance`), w = 0
 
 The AOV contract's conventions (`gipipe.backends.base`) are applied here, once for every GL
-backend: sphere / rect / disk lights are drawn as geometry (`gipipe.lightshapes`: black,
+backend: sphere / rect / disk lights are drawn as geometry (`gipipe.scene.lightshapes`: black,
 emitting, occluding), a single-sided back face gets albedo 0, and the background carries the
 dome's radiance in ``emission``.
 
 "View space" is the camera's *rigid* frame (`Camera.frame`: a scale, shear or mirror in the camera
-transform is not applied, as in usd-core; see `gipipe.camera.camera_frame`), so lengths in it are
+transform is not applied, as in usd-core; see `gipipe.scene.camera.camera_frame`), so lengths in it are
 world units.
 
 Precision: a camera-relative frame, as engines use. Positions are recentred on the camera's
@@ -48,9 +48,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from gipipe.backends.gl.context import bind_textures, get_context, load_program, timed
-from gipipe.camera import Camera
-from gipipe.lights import dome_background, dome_radiance
-from gipipe.lightshapes import light_shapes
+from gipipe.scene.camera import Camera
+from gipipe.scene.lights import dome_background, dome_radiance
+from gipipe.scene.lightshapes import light_shapes
 
 GBUFFER_TARGETS = ("depth", "normal", "position", "albedo", "emission", "mapped_normal")
 _WRAP_MODES = {"repeat": 0, "mirror": 1, "clamp": 2, "black": 3}
@@ -63,7 +63,7 @@ _WRAP_MODES = {"repeat": 0, "mirror": 1, "clamp": 2, "black": 3}
 def rigid_camera(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
     """(rigid camera_to_world (4, 4), projection (4, 4)) of a camera, float64.
 
-    The rigid frame is `Camera.frame` (`gipipe.camera.camera_frame` owns what a scale in the
+    The rigid frame is `Camera.frame` (`gipipe.scene.camera.camera_frame` owns what a scale in the
     camera transform means: nothing, as in usd-core), so view-space lengths are world units,
     the clipping range is the authored one, and ``projection @ inv(rigid)`` draws the pixels of
     ``camera.primary_rays()``.
@@ -97,7 +97,7 @@ class MeshDraw:
     albedo_texture: object = None       # (moderngl.Texture, (wrap_s, wrap_t)) or None
     emission_texture: object = None
     normal_texture: object = None       # tangent-space normal map, as albedo_texture
-    light: str | None = None            # a light shape (`gipipe.lightshapes`): the light's path
+    light: str | None = None            # a light shape (`gipipe.scene.lightshapes`): the light's path
     # An opacity cutout or partial opacity: (moderngl.Texture of the thresholded mask or of the
     # opacity, or None for a constant opacity, (wrap_s, wrap_t), that constant: 0 for a
     # surface cut out everywhere); None for an opaque material.

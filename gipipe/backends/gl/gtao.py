@@ -11,7 +11,7 @@ camera and viewport. The algorithm is ``shaders/gtao.frag.glsl`` (main pass, aft
 Per pixel: ``slices`` screen-space directions (rotated per pixel by an R2/Hilbert sequence); along
 each, ``steps`` depth samples per side find the horizon angles; the visible arc between them is
 integrated in closed form with the cosine weight (the paper's a_hat), so ``ao`` is what the
-contract defines (`gipipe.effects.AO_DEFINITION`): 1 = unoccluded, cosine-weighted, occluders
+contract defines (`gipipe.scene.effects.AO_DEFINITION`): 1 = unoccluded, cosine-weighted, occluders
 beyond ``radius`` world units ignored. Like every depth-buffer method it cannot see what the
 camera does not (occluders off-screen or hidden behind the first surface), and it treats the
 depth buffer as a height field (everything behind a visible surface is solid).
@@ -296,7 +296,7 @@ def gtao_constants(settings: GTAOSettings, camera, viewport: tuple[int, int], *,
                    frame_index: int = 0) -> GTAOConstants:
     """Settings + camera + viewport -> the constants the shaders see (no GL, no side effects).
 
-    camera: `gipipe.camera.Camera`; viewport: (w, h) pixels; ao_radius: the AO radius of the
+    camera: `gipipe.scene.camera.Camera`; viewport: (w, h) pixels; ao_radius: the AO radius of the
     render in world units, as `Backend.render` resolved it (`Backend.ao_radius`: ``radius`` 0 =
     the stage's); projection: the G-buffer's clip-from-view matrix (default
     ``camera.projection_matrix()``).
@@ -419,8 +419,8 @@ def _remember(key: tuple, value: tuple) -> None:
 
 
 def _history_geometry(scene, camera):
-    """`gipipe.temporal.FrameGeometry` of ``scene`` through ``camera`` (default its own)."""
-    from gipipe.temporal import frame_geometry
+    """`gipipe.scoring.temporal.FrameGeometry` of ``scene`` through ``camera`` (default its own)."""
+    from gipipe.scoring.temporal import frame_geometry
 
     if camera is not None:
         scene = dataclasses.replace(scene, camera=camera)
@@ -517,7 +517,7 @@ class GTAOBackend(Backend):
         AO, each reprojected into this frame (`GTAOSettings.temporal_frames`)."""
         from gipipe.backends.gl.context import timed
         from gipipe.scene import load_stage
-        from gipipe.temporal import reproject
+        from gipipe.scoring.temporal import reproject
 
         if scene.time is None:
             log.append("temporal_frames: the stage has no time code; no history averaged")

@@ -21,7 +21,7 @@ W(r) = 1 - r^2 / R^2, and
 
 the paper's AO = 1 - 1/N_d sum (sin h - sin t) W with NVIDIA's per-sample attenuation.
 
-How ``ao`` maps to the contract (`gipipe.effects.AO_DEFINITION`: 1 = unoccluded, cosine-weighted,
+How ``ao`` maps to the contract (`gipipe.scene.effects.AO_DEFINITION`: 1 = unoccluded, cosine-weighted,
 rays bounded by the AO radius in world units): 1 = unoccluded, and R is the contract's radius
 (``radius`` 0 = the stage's ``gipipe:ao:radius``), so nothing beyond R occludes. It is not
 rescaled into a cosine-weighted value: gipipe scores approximations against the reference, and

@@ -303,7 +303,7 @@ class ProbesBackend(Backend):
             # Emission (light shapes, emissive faces, the sky) is always part of beauty (base.py).
             result.add("beauty", direct + indirect + emission)
         frame_ms = timer.ms
-        # The one-off bake first (as first baked, also on a cache hit: gipipe.score splits
+        # The one-off bake first (as first baked, also on a cache hit: gipipe.scoring.score splits
         # passes named "bake*" off the frame), then the per-frame passes in schedule order.
         result.timings_ms = ({"bake": round(field.bake_ms, 3)} if field is not None else {}) \
             | frame_ms

@@ -3,7 +3,7 @@
 The "scene without the effect": what a real-time renderer shows before any AO or GI is added.
 Per light, ``direct = albedo / pi * E * V``:
 
-    E   the unshadowed irradiance, exact for every light type of `gipipe.lights`:
+    E   the unshadowed irradiance, exact for every light type of `gipipe.scene.lights`:
         distant  E_perp * cos;  point  I cos / d^2;
         rect, emissive polygon (a ``mesh`` light, per triangle)  Lambert's polygon formula
                  (Lambert 1760; Arvo 1995), clipped to the horizon;
@@ -19,7 +19,7 @@ Per light, ``direct = albedo / pi * E * V``:
         tiles of one atlas) per sample point, ``shadow_samples`` stratified points on the light
         (1 for a point light), each filtered with PCF; their mean is the fraction of the light
         a point sees, which gives the penumbra. An emissive mesh is left out of its own maps,
-        a sphere / rect / disk light's shape (drawn in the G-buffer, `gipipe.lightshapes`) out
+        a sphere / rect / disk light's shape (drawn in the G-buffer, `gipipe.scene.lightshapes`) out
         of its own; other lights' shapes cast shadows like any geometry. The maps are drawn
         from the casters recentred on the light, never the camera, and kept between renders
         under a digest of what draws them (`gipipe.backends.gl.shadow_cache`): a shot's static
@@ -27,7 +27,7 @@ Per light, ``direct = albedo / pi * E * V``:
     DomeLight: an ambient term, ``ambient(n) * albedo`` with ambient(n) = E(n) / pi the dome's
         irradiance over pi at the normal (its radiance L for a constant dome: the reflected
         radiance of an unoccluded diffuse surface under it; a lat-long texture is prefiltered
-        to nine spherical harmonics, `gipipe.lights.dome_ambient_sh`), unshadowed -- occlusion
+        to nine spherical harmonics, `gipipe.scene.lights.dome_ambient_sh`), unshadowed -- occlusion
         of the dome is exactly what the AO backends add.
 
 AOVs: ``direct`` (with the dome's ambient term), ``emission`` (the visible face's emitted
@@ -58,7 +58,7 @@ from gipipe.backends.gl.gbuffer import (GBUFFER_TARGETS, GBuffer, corner_positio
                                         cutout_samplers, read_texture, render_gbuffer,
                                         rigid_camera, scene_geometry)
 from gipipe.backends.passes import Pass, PassGraph
-from gipipe.lights import dome_ambient_sh, dome_radiance
+from gipipe.scene.lights import dome_ambient_sh, dome_radiance
 
 LIGHT_TYPE_CODES = {"distant": 0, "point": 1, "sphere": 2, "rect": 3, "disk": 4, "mesh": 5}
 # Faces of a cube shadow map, +X -X +Y -Y +Z -Z: rows are (right, up, backward) in the light
@@ -203,7 +203,7 @@ class ShadowView:
     ortho_window: tuple[float, float, float, float] = (0.0, 1.0, 0.0, 1.0)
     tile_tan: float = 1.0
     exclude_mesh: int | None = None
-    exclude_light: str | None = None   # a light's own shape (`gipipe.lightshapes`) is left out
+    exclude_light: str | None = None   # a light's own shape (`gipipe.scene.lightshapes`) is left out
     origin: np.ndarray = field(default_factory=lambda: np.zeros(3))     # world, cube views
     emitter_normal: np.ndarray = field(default_factory=lambda: np.zeros(3))  # 0: isotropic
     direction: np.ndarray = field(default_factory=lambda: np.zeros(3))  # orthographic views
@@ -999,7 +999,7 @@ class RasterBackend(Backend):
         get_context()
 
     # Geometry AOVs (`gipipe.backends.registry.geometry_backend`): what the camera sees, for
-    # the pipeline's pixel regions (`gipipe.score`'s edge band and surfaces).
+    # the pipeline's pixel regions (`gipipe.scoring.score`'s edge band and surfaces).
     geometry_aovs: ClassVar[frozenset] = frozenset({"depth", "normal", "emission"})
 
     def render_geometry(self, scene) -> RenderResult:

@@ -36,7 +36,7 @@ Passes of the sphere and hemisphere methods (the multi-pass structure of the the
 
 The ``ao`` AOV is the thesis' debug view ("the effect alone", white = unoccluded) and keeps
 gipipe's contract: 1 = unoccluded, occluders only within ``radius`` world units
-(`gipipe.effects.AO_DEFINITION`). The thesis formula is not calibrated to the cosine-weighted
+(`gipipe.scene.effects.AO_DEFINITION`). The thesis formula is not calibrated to the cosine-weighted
 ground truth (a fully enclosed point reaches about 1 - 1/(2 (1 + d)), not 0): measuring that gap
 is what gipipe is for.
 

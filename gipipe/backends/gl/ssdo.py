@@ -31,7 +31,7 @@ Per pixel P (normal N, albedo rho), per sample of the SSAO kernel flipped into N
 Sender radiance L_s (setting ``sender``; ``ss_sender_radiance`` in ``ssao_common.glsl``):
     "reflected" (default)  L_s = D_s + rho_s L_dome: the light the sender *reflects*, from the
         raster pass (D = shadowed direct light of every non-dome light). Emission is left out on
-        purpose: every emissive surface is a light in gipipe (`gipipe.lights`, "mesh"), whose
+        purpose: every emissive surface is a light in gipipe (`gipipe.scene.lights`, "mesh"), whose
         light on P the raster pass already puts in ``direct``; counting its emission again as a
         bounce would double it (the reference's ``indirect`` starts at the first reflection).
     "direct+emission"  L_s = D_s + E_s, what a framebuffer holds.

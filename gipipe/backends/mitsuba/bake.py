@@ -9,7 +9,7 @@ Per texel of the atlas (`gipipe.backends.mitsuba.atlas`), all texels x samples i
 wavefront per batch (no Python loop over texels):
 
     ao                   fraction of cosine-weighted rays of length ``ao_radius`` that escape
-                         (`gipipe.effects.AO_DEFINITION`; 1 = unoccluded), ``scene.ray_test``
+                         (`gipipe.scene.effects.AO_DEFINITION`; 1 = unoccluded), ``scene.ray_test``
     ao_back              the same about the reversed normal: the AO a back face shows (the AOV
                          contract takes AO about the normal turned towards the viewer)
     irradiance_direct    E_d = integral of L_emitted cos over the hemisphere, with shadows:
@@ -215,7 +215,7 @@ def _lights_key(scene) -> str:
 
 def _light_shapes_key(scene) -> str:
     """The geometry of the sphere / rect / disk lights: it occludes AO rays (not their power)."""
-    from gipipe.lightshapes import SHAPED_LIGHT_TYPES
+    from gipipe.scene.lightshapes import SHAPED_LIGHT_TYPES
 
     parts: list = []
     for light in scene.lights:
@@ -539,7 +539,7 @@ class _TexelBaker:
             var = np.zeros_like(mean)
         return mean.reshape(n_texels, -1), var.reshape(n_texels, -1)
 
-    # -- ao: 1 = unoccluded, cosine-weighted, bounded by the AO radius (gipipe.effects) --------
+    # -- ao: 1 = unoccluded, cosine-weighted, bounded by the AO radius (gipipe.scene.effects) --------
     def _ao_kernel(self, ts, sl, samples, back: bool = False):
         import drjit as dr
         import mitsuba as mi
@@ -1008,7 +1008,7 @@ class BakeBackend(Backend):
                 result.add("emission", emission)
             result.add("beauty", direct + indirect + emission)
         # Per-frame passes (the real-time cost) plus one "bake" pass, the one-off cost as first
-        # baked (also on a cache hit): gipipe.score splits passes named "bake*" off the frame.
+        # baked (also on a cache hit): gipipe.scoring.score splits passes named "bake*" off the frame.
         result.timings_ms = {**timings, "bake": round(lightmaps.bake_ms, 3)}
         atlas = lightmaps.atlas
         result.metadata.update({

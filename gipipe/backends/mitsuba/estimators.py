@@ -1,6 +1,6 @@
 """The Monte Carlo estimators the reference's integrators and the bake share, written once.
 
-`ao_sample`    one sample of gipipe's AO (`gipipe.effects.AO_DEFINITION`) at a surface point;
+`ao_sample`    one sample of gipipe's AO (`gipipe.scene.effects.AO_DEFINITION`) at a surface point;
 `mis_weight`   Veach's power heuristic, the MIS weight of next-event estimation against BSDF
                (or cosine) sampling.
 

@@ -1,7 +1,7 @@
 """The reference's integrators, written in Python/Dr.Jit and registered with Mitsuba.
 
 ``gipipe_ao``   ambient occlusion with the one meaning gipipe gives it
-                (`gipipe.effects.AO_DEFINITION`): cosine-weighted hemisphere visibility around
+                (`gipipe.scene.effects.AO_DEFINITION`): cosine-weighted hemisphere visibility around
                 the shading normal, rays bounded by the AO radius, 1 = unoccluded.
 ``gipipe_path`` a unidirectional path tracer (Mitsuba's ``path`` with next-event estimation and
                 MIS, ported line by line) that splits each sample's radiance into the

@@ -27,7 +27,7 @@ tests the light against the geometric normal; its diffuse closure takes ``N`` as
   is the plain Lambert integral every other gipipe backend computes).
 
 Parameters: ``normalmap`` (texture, RGB = (n + 1) / 2 in the tangent frame, read raw), one
-nested ``bsdf``. AO never sees the map (`gipipe.effects.AO_DEFINITION`: about the mesh's
+nested ``bsdf``. AO never sees the map (`gipipe.scene.effects.AO_DEFINITION`: about the mesh's
 shading normal), since the AO integrator does not evaluate BSDFs.
 
 `register()` defines and registers the plugin for the active variant (called by

@@ -26,7 +26,7 @@ stratified and, over the rotation, uniform, so every estimate below is unbiased)
     SH L2       L_lm = 4 pi / N sum_j L(d_j) Y_lm(d_j) (uniform directions: pdf 1 / (4 pi)),
                 convolved with the clamped cosine (Ramamoorthi & Hanrahan 2001, eq. 8:
                 A_0 = pi, A_1 = 2 pi / 3, A_2 = pi / 4), so E(n) = sum_lm A_l L_lm Y_lm(n) is
-                irradiance [W / unit^2]; the basis and band order are `gipipe.lights`' (its one
+                irradiance [W / unit^2]; the basis and band order are `gipipe.scene.lights`' (its one
                 owner). A constant radiance L gives E = pi L exactly; one distant light of
                 irradiance E_0 from l gives E_0 (1/4 + x/2 + (5/32)(3x^2 - 1)), x = n . l: the
                 L2 truncation of E_0 max(x, 0) (1.0625 E_0 at x = 1, not E_0).
@@ -183,7 +183,7 @@ def static_scene(scene):
 @dataclass(eq=False)
 class ProbeField:
     """A baked grid. irradiance_direct, irradiance_indirect: (P, 9, 3) float32 coefficients of
-    E(n) = sum_k c_k Y_k(n) [W / unit^2] (`gipipe.lights`' basis); moments: (P, R, R, 2) float32
+    E(n) = sum_k c_k Y_k(n) [W / unit^2] (`gipipe.scene.lights`' basis); moments: (P, R, R, 2) float32
     mean and mean square of the hit distance (world units) per octahedral texel (row = v);
     valid: (P,) bool (False: inside geometry, filled from its neighbours)."""
 
@@ -247,14 +247,14 @@ def texel_directions(resolution: int) -> np.ndarray:
 def sh_irradiance_basis(directions: np.ndarray) -> np.ndarray:
     """(..., 9): Y_k(d) times the clamped-cosine convolution A_l (R&H 2001): projecting radiance
     onto it (times the solid angle) gives the irradiance coefficients directly."""
-    from gipipe.lights import _SH_BAND_SCALE, _sh9
+    from gipipe.scene.lights import _SH_BAND_SCALE, _sh9
 
     return _sh9(directions) * (math.pi * _SH_BAND_SCALE)
 
 
 def evaluate_sh(coefficients: np.ndarray, normals: np.ndarray) -> np.ndarray:
     """E(n) (..., 3) of irradiance coefficients (9, 3) at unit normals (..., 3)."""
-    from gipipe.lights import _sh9
+    from gipipe.scene.lights import _sh9
 
     return _sh9(np.asarray(normals, np.float64)) @ np.asarray(coefficients, np.float64)
 

@@ -43,7 +43,7 @@ import numpy as np
 from gipipe.backends.base import (Backend, ContractProfile, RenderResult, Settings,
                                   ao_radius_setting, setting)
 from gipipe.backends.mitsuba.cache import REFERENCE_VERSION
-from gipipe.effects import AO_DEFINITION, DEFAULT_AO_RADIUS_FRACTION, EFFECTS
+from gipipe.scene.effects import AO_DEFINITION, DEFAULT_AO_RADIUS_FRACTION, EFFECTS
 from gipipe.errors import BackendUnavailable
 
 MAX_SPP = 1 << 20           # per AOV: target_error never asks for more than this
@@ -113,7 +113,7 @@ class ReferenceBackend(Backend):
         read no material, so their images are the same either way): where the reference and a
         diffuse-only backend differ by material, not by light transport."""
         from gipipe.backends.mitsuba.translate import is_principled
-        from gipipe.effects import SHADED_EFFECTS
+        from gipipe.scene.effects import SHADED_EFFECTS
 
         if settings.materials == "diffuse" or not scene.effects.requested & SHADED_EFFECTS:
             return []

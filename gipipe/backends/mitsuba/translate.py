@@ -28,7 +28,7 @@ What is mapped (docs/reference.md has the full table):
     materials  Lambertian ``diffuse`` (reflectance = diffuseColor or its texture); ``principled``
                when metallic > 0 or roughness < 0.5 and ``materials="auto"``; ``twosided`` when
                the mesh is doubleSided (otherwise back faces are black, as in Mitsuba).
-    lights     from the `gipipe.lights.Light` records only: distant -> directional (irradiance),
+    lights     from the `gipipe.scene.lights.Light` records only: distant -> directional (irradiance),
                point -> point (intensity), sphere -> sphere shape + area, rect -> rectangle +
                area, disk -> disk + area, dome -> constant (envmap with its lat-long texture),
                emissive mesh -> area on that mesh. A light that emits nothing (`Light.emits`:
@@ -350,7 +350,7 @@ def _bsdf_dict(mat, double_sided: bool, materials: str, warnings: list[str]) -> 
 
 
 # --------------------------------------------------------------------------------------------
-# Lights (from the Light records only; gipipe.lights owns the units)
+# Lights (from the Light records only; gipipe.scene.lights owns the units)
 # --------------------------------------------------------------------------------------------
 
 _BLACK = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}}
@@ -372,7 +372,7 @@ def _frame_matrix(axis_u, axis_v, normal, position, centre, scale) -> np.ndarray
 
 
 def _rect_texture(light, to_world: np.ndarray) -> dict:
-    """A RectLight's texture (`gipipe.lights.Light.texture`, times its mean radiance) as the
+    """A RectLight's texture (`gipipe.scene.lights.Light.texture`, times its mean radiance) as the
     bitmap of its Mitsuba rectangle. Mitsuba's rectangle has uv = (local x + 1, local y + 1) / 2
     and a bitmap's row j at v = (j + 0.5) / H; USD's st runs along the light's +X (axis_u) and
     +Y (axis_v) with the file's row 0 at t = 1. So the rows are flipped, and transposed where
@@ -404,7 +404,7 @@ def _light_dict(light, centre, scale, warnings) -> dict | None:
         if light.texture is None:
             return {"type": "constant", "radiance": _rgb(light.radiance)}
         # UsdLux's lat-long map and Mitsuba's envmap agree in the dome's own frame
-        # (gipipe.lights, module doc): the dome's world rotation is the envmap's to_world.
+        # (gipipe.scene.lights, module doc): the dome's world rotation is the envmap's to_world.
         rgb = np.asarray(light.texture, np.float32) * np.float32(light.radiance)
         m = np.eye(4)
         m[:3, :3] = light.frame
@@ -431,10 +431,10 @@ def _light_dict(light, centre, scale, warnings) -> dict | None:
 # --------------------------------------------------------------------------------------------
 
 def build_sensor(camera, centre, scale, resolution=None) -> dict:
-    """The Mitsuba sensor dict for a `gipipe.camera.Camera` in the (centre, scale) frame.
+    """The Mitsuba sensor dict for a `gipipe.scene.camera.Camera` in the (centre, scale) frame.
 
     Pixel (i, j) of the film is pixel (i, j) of the camera: same window, same grid, box filter.
-    The sensor sits at the camera's rigid `Camera.frame` (`gipipe.camera.camera_frame` owns what
+    The sensor sits at the camera's rigid `Camera.frame` (`gipipe.scene.camera.camera_frame` owns what
     a scale in the camera transform means), with the clipping range and window as authored.
     """
     import mitsuba as mi

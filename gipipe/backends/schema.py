@@ -41,7 +41,7 @@ API_NAME = "GipipeRenderSettingsAPI"       # the schema identifier: what a prim'
 TYPE_NAME = "GipipeSchemaRenderSettingsAPI"
 APPLIES_TO = "RenderSettings"
 SCHEMA_DIR = Path(__file__).resolve().parent / "usd_schema"
-GENERATED_BY = "scripts/usd_schema.py (gipipe.schema.write_schema)"
+GENERATED_BY = "scripts/usd_schema.py (gipipe.backends.schema.write_schema)"
 
 API_DOC = (
     "gipipe's settings on a RenderSettings prim: the effects to simulate, the AO radius and "
@@ -85,7 +85,7 @@ class SchemaAttribute:
 def stage_attribute_specs() -> list[SchemaAttribute]:
     """The attributes of `_STAGE_ATTRIBUTE_SPECS`, in `STAGE_ATTRIBUTES` order."""
     from gipipe.backends.base import STAGE_ATTRIBUTES
-    from gipipe.effects import EFFECTS
+    from gipipe.scene.effects import EFFECTS
 
     missing = set(STAGE_ATTRIBUTES) ^ set(_STAGE_ATTRIBUTE_SPECS)
     if missing:   # a new stage attribute needs its type and doc here

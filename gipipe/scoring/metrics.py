@@ -250,7 +250,7 @@ def flip_map(test, reference, mode: str, exposures: dict | None = None) -> np.nd
 
     LDR: linear values clipped to [0, 1] (FLIP encodes them as sRGB, as they are displayed).
     HDR: linear radiance clipped at 0; the exposure range is ``exposures`` (`hdr_flip_exposures`
-    of some image: `gipipe.score` takes it from the mean reference over the surfaces, so one
+    of some image: `gipipe.scoring.score` takes it from the mean reference over the surfaces, so one
     noisy maximum does not decide it) or, without it, FLIP's own rule on the reference.
     Scalar images are replicated to grey RGB.
     """
@@ -680,7 +680,7 @@ def score_image(test, reference, aov: str, mask=None, flip_error: np.ndarray | N
     reuses the full-image maps instead of recomputing them; both are neighbourhood filters, so
     restricting the map, not the input, is also the right definition). With both maps given, a
     masked call only touches the masked pixels. ``peak``: PSNR's peak (default `default_peak`;
-    `gipipe.score` passes `reference_peak` of the mean reference over the surfaces).
+    `gipipe.scoring.score` passes `reference_peak` of the mean reference over the surfaces).
     """
     x, y, m = _pair(test, reference, mask)
     peak = default_peak(y, aov == "ao") if peak is None else float(peak)

@@ -10,7 +10,7 @@
   comment): the verdict, the counts, and a table of the regressions and improvements, each row
   linking to its stage in the report.
 
-Both read a `gipipe.gate.GateReport` and never change the verdict.
+Both read a `gipipe.scoring.gate.GateReport` and never change the verdict.
 """
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ from pathlib import Path
 
 from gipipe.io.atomic import write_text
 
-# A finding's key is (stage, backend, preset, aov, region, metric), as `gipipe.gate.Finding`.
+# A finding's key is (stage, backend, preset, aov, region, metric), as `gipipe.scoring.gate.Finding`.
 FIELDS = ("stage", "backend", "preset", "aov", "region", "metric")
 
 

@@ -5,7 +5,7 @@ occluder, AO that pops as the camera moves. This module measures it against the 
 camera that reveals new surfaces or a light that moves is not counted as flicker.
 
 Reprojection (`reproject`). Every surface pixel p of frame t+1 is lifted to the world with its
-exact view depth (the geometry AOVs', `gipipe.regions.geometry_regions`) and frame t+1's camera,
+exact view depth (the geometry AOVs', `gipipe.scoring.regions.geometry_regions`) and frame t+1's camera,
 projected into frame t's camera, and frame t's image is read there bilinearly (4 taps with
 weights w_k, sum 1). A pixel is dropped (disoccluded) when it falls outside frame t, when a tap is
 not a surface pixel of frame t (background, emitter), or when a tap's depth in frame t disagrees
@@ -49,9 +49,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gipipe.camera import Camera
+from gipipe.scene.camera import Camera
 from gipipe.io.csv import FLICKER_REGION, SHOT_FRAME
-from gipipe.regions import geometry_regions
+from gipipe.scoring.regions import geometry_regions
 
 # A tap agrees with the reprojected point when their depths (seen from camera t) differ by less
 # than this fraction of the depth plus the tap's depth step to its neighbours. 1 % is well above
@@ -94,7 +94,7 @@ class Reprojection:
 
 
 def frame_geometry(scene) -> FrameGeometry | None:
-    """The exact depth and surfaces of ``scene``'s camera (`gipipe.regions.geometry_regions`: the
+    """The exact depth and surfaces of ``scene``'s camera (`gipipe.scoring.regions.geometry_regions`: the
     geometry AOVs of the registry's geometry backend), or None where none can run (then no
     flicker is measured)."""
     found = geometry_regions(scene)
@@ -114,7 +114,7 @@ def _view_points(camera: Camera, depth: np.ndarray) -> np.ndarray:
 
 def _pixel_coordinates(camera: Camera, view: np.ndarray) -> tuple[np.ndarray, ...]:
     """(column, row, depth) of view-space points: continuous pixel coordinates (pixel (i, j)'s
-    centre at (i, j), `gipipe.camera`) and view depth."""
+    centre at (i, j), `gipipe.scene.camera`) and view depth."""
     depth = -view[..., 2]
     if camera.projection == "perspective":
         with np.errstate(divide="ignore", invalid="ignore"):

@@ -1,7 +1,7 @@
 """What ``gipipe info`` reports about a loaded stage (JSON-ready)."""
 from __future__ import annotations
 
-from gipipe.effects import EFFECTS
+from gipipe.scene.effects import EFFECTS
 from gipipe.scene import Scene
 
 
@@ -48,7 +48,7 @@ def stage_info(scene: Scene, resolution_flag: bool = False) -> dict:
     """The JSON ``gipipe info --json`` prints. ``camera``, ``resolution`` and
     ``resolution_source`` (`resolution_source`) are None for a stage without a camera (such a
     stage can be inspected, not rendered). ``effects.reasons`` lists the effects in the
-    contract's order (`gipipe.effects.EFFECTS`), so the output is the same on every run."""
+    contract's order (`gipipe.scene.effects.EFFECTS`), so the output is the same on every run."""
     cam = scene.camera
     effects = scene.effects.to_dict()
     effects["reasons"] = {e: effects["reasons"][e] for e in EFFECTS if e in effects["reasons"]}

@@ -15,7 +15,7 @@ from typing import Optional
 import typer
 
 from gipipe.errors import GipipeError
-from gipipe.tune import (DEFAULT_MAX_EVALS, DEFAULT_RESOLUTION,  # light: imports no renderer
+from gipipe.scoring.tune import (DEFAULT_MAX_EVALS, DEFAULT_RESOLUTION,  # light: imports no renderer
                          DEFAULT_SPP)
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
@@ -62,7 +62,7 @@ def info(stage: Path = StageArg, json_out: bool = typer.Option(False, "--json", 
 
     A stage without any camera can still be inspected (camera: null); rendering needs one.
     """
-    from gipipe.info import resolution_text, stage_info
+    from gipipe.cli.info import resolution_text, stage_info
     from gipipe.scene import load_stage
 
     scene = load_stage(stage, time=time, camera=camera, resolution=parse_resolution(resolution),
@@ -142,7 +142,7 @@ def configure(stage: Path = StageArg,
 def schema_path():
     """The folder of gipipe's codeless USD API schema (GipipeRenderSettingsAPI): add it to
     PXR_PLUGINPATH_NAME so usdview, Houdini and other USD tools know gipipe's attributes."""
-    from gipipe.schema import SCHEMA_DIR
+    from gipipe.backends.schema import SCHEMA_DIR
 
     typer.echo(str(SCHEMA_DIR))
 
@@ -158,7 +158,7 @@ def preview(stage: Path = StageArg,
                                         "irradiance, invalid ones as red crosses.")):
     """An overview picture: geometry seen from outside the camera, its frustum, light gizmos,
     back-facing (orange) and flipped-normal (magenta) triangles."""
-    from gipipe.preview import preview_stage
+    from gipipe.cli.preview import preview_stage
 
     written = preview_stage(stage, out, window_size=parse_resolution(size), time=time,
                             camera=camera, probes=probes)
@@ -222,7 +222,7 @@ def doctor(backends_: Optional[str] = typer.Option(
            json_out: bool = typer.Option(False, "--json", help="JSON output.")):
     """Whether each backend can run here, and why not: EGL / OpenGL, libLLVM, Mitsuba,
     xatlas, Chromium (the report's browser tests). Exit 1 when a checked backend cannot run."""
-    from gipipe.doctor import check
+    from gipipe.cli.doctor import check
 
     report = check(_backend_list(backends_))
     if json_out:
@@ -234,7 +234,7 @@ def doctor(backends_: Optional[str] = typer.Option(
 
 
 # --------------------------------------------------------------------------------------------
-# Scoring commands (gipipe/score.py, gate.py, sweep.py, report.py)
+# Scoring commands (gipipe/scoring/score.py, gate.py, sweep.py, report.py)
 # --------------------------------------------------------------------------------------------
 
 def _backend_list(text: str | None) -> tuple[str, ...] | None:
@@ -308,7 +308,7 @@ def _check_until(until: bool, time_budget, backends, allocation=None) -> str:
     the allocation (default adaptive)."""
     import math
 
-    from gipipe.score import ALLOCATIONS
+    from gipipe.scoring.score import ALLOCATIONS
 
     if allocation is not None:
         if not until:
@@ -366,7 +366,7 @@ def score(stages: list[Path] = typer.Argument(..., help="USD stages or folders o
 
     Rerunning the same command resumes: finished jobs are not recomputed."""
     from gipipe.presets import is_preset_file, score_presets
-    from gipipe.score import ScoreOptions, print_summary, run_score
+    from gipipe.scoring.score import ScoreOptions, print_summary, run_score
 
     if spp is not None and spp < 1:
         raise GipipeError(f"--spp {spp}: must be >= 1")
@@ -412,8 +412,8 @@ def sweep(stages: list[Path] = typer.Argument(..., help="USD stages or folders o
           skip_unavailable: bool = SkipUnavailableOpt):
     """Accuracy vs time: every preset, the reference at 1, 4, 16... spp; pareto.csv + plots."""
     from gipipe.presets import is_preset_file, score_presets
-    from gipipe.score import ScoreOptions, default_backends, print_summary
-    from gipipe.sweep import run_sweep
+    from gipipe.scoring.score import ScoreOptions, default_backends, print_summary
+    from gipipe.scoring.sweep import run_sweep
 
     if spp is not None and spp < 1:
         raise GipipeError(f"--spp {spp}: must be >= 1")
@@ -473,7 +473,7 @@ def tune(stages: list[Path] = typer.Argument(..., help="USD stages (or folders) 
     budget; writes OUT/<backend>-tuned.toml (for --preset FILE) and OUT/tune.csv.
 
     Rerunning the same command resumes: settings already scored are not rendered again."""
-    from gipipe.tune import TuneOptions, print_tune, run_tune
+    from gipipe.scoring.tune import TuneOptions, print_tune, run_tune
 
     names = None if fields is None else tuple(f.strip() for f in fields.split(",") if f.strip())
     options = TuneOptions(out=out, backend=backend, budget_ms=budget_ms, fields=names,
@@ -486,7 +486,7 @@ def tune(stages: list[Path] = typer.Argument(..., help="USD stages (or folders) 
 @app.command()
 def report(folder: Path = typer.Argument(..., help="Output folder of gipipe score / sweep.")):
     """Write FOLDER/report.html (offline: images are the PNGs in FOLDER)."""
-    from gipipe.report import build_report
+    from gipipe.scoring.report import build_report
 
     typer.echo(str(build_report(folder)))
 
@@ -511,10 +511,10 @@ def gate(metrics: Path = typer.Argument(..., help="A score folder (its images ag
          report_url: Optional[str] = typer.Option(None, "--report-url", help="Link the summary's "
                                                   "rows to this report page.")):
     """CI regression gate: exit 0 pass, 1 a change / NaN / missing job, 2 bad input."""
-    from gipipe.gate import print_gate, print_image_gate
+    from gipipe.scoring.gate import print_gate, print_image_gate
 
     if image_test is not None:
-        from gipipe.gate import gate_images
+        from gipipe.scoring.gate import gate_images
 
         if junit is not None or summary is not None:
             raise GipipeError("--junit and --summary report the folder gate; they do not "
@@ -523,7 +523,7 @@ def gate(metrics: Path = typer.Argument(..., help="A score folder (its images ag
         results = gate_images(metrics, baseline, image_test)
         print_image_gate(results)
         raise typer.Exit(0 if all(r.passed for _, r in results) else 1)
-    from gipipe.gate import CSV_GATE_RETIRED, gate_folder, load_image_rules, \
+    from gipipe.scoring.gate import CSV_GATE_RETIRED, gate_folder, load_image_rules, \
         write_folder_baseline
 
     if not metrics.is_dir():
@@ -535,7 +535,7 @@ def gate(metrics: Path = typer.Argument(..., help="A score folder (its images ag
     report = gate_folder(metrics, baseline, load_image_rules(rules))
     print_gate(report, metrics, baseline)
     if junit is not None or summary is not None:
-        from gipipe.ci_outputs import write_junit, write_summary
+        from gipipe.scoring.ci_outputs import write_junit, write_summary
 
         if junit is not None:
             write_junit(junit, report)

@@ -2,7 +2,7 @@
 
 The AOV contract (`gipipe.backends.base`, "Light shapes") makes a sphere, rect or disk light a
 real emitter: seen by the camera with its radiance in ``emission``, black (albedo 0) as a
-receiver, one-sided for rect and disk (they emit along their local -Z, `gipipe.lights`), and an
+receiver, one-sided for rect and disk (they emit along their local -Z, `gipipe.scene.lights`), and an
 occluder like any other geometry for AO and shadows. The reference gets that from Mitsuba's
 ``sphere`` / ``rectangle`` / ``disk`` shapes (`gipipe.backends.mitsuba.translate`); the GL
 G-buffer draws the triangles made here.
@@ -39,7 +39,7 @@ class LightShape:
 
 
 def light_shapes(lights) -> list[LightShape]:
-    """The `LightShape` of every sphere / rect / disk `gipipe.lights.Light` with a radiance
+    """The `LightShape` of every sphere / rect / disk `gipipe.scene.lights.Light` with a radiance
     (treatAsPoint spheres are ``point`` lights: no shape)."""
     out = []
     for light in lights:

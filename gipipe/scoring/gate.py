@@ -5,7 +5,7 @@
 with its variance, and a run fails where
 
 - an approximation's paired difference delta = MSE(new, r) - MSE(old, r) against the *run's*
-  mean reference r (`gipipe.metrics.mse_delta`: the reference's noise in the two MSEs cancels
+  mean reference r (`gipipe.scoring.metrics.mse_delta`: the reference's noise in the two MSEs cancels
   but for 2 mean((new - old) e)) has |z| above the Sidak threshold over every gated test at
   family-wise level `IMAGE_GATE_ALPHA` **and** |delta| exceeds the practical tolerance
   ``abs + rel * MSE(old, r)`` (``[images]`` in the rules file). Better counts as a change too:
@@ -13,7 +13,7 @@ with its variance, and a run fails where
   together with the change that moved it. A Monte Carlo backend's (the bake's) own noise is
   added to the standard error, estimated from the two renders' difference;
 - the reference, a new Monte Carlo estimate whatever the seed and the CPU, is compared with
-  the baseline's by `gipipe.metrics.compare_estimates`: every variance raised to a float32
+  the baseline's by `gipipe.scoring.metrics.compare_estimates`: every variance raised to a float32
   round-off floor, a per-pixel Welch test at the Sidak level finds outlier pixels (more than
   `REFERENCE_OUTLIER_FRACTION` of them fail), and a pooled z per AOV and channel over the other
   pixels, Sidak-corrected with the rows above, sees a bias of every pixel;
@@ -117,9 +117,9 @@ class GateReport:
 # --------------------------------------------------------------------------------------------
 
 def gate_images(test_path, reference_path, method: str) -> list[tuple[str, "object"]]:
-    """Apply `gipipe.metrics.blender_gate` or `mitsuba_gate` to every layer the two EXRs share
+    """Apply `gipipe.scoring.metrics.blender_gate` or `mitsuba_gate` to every layer the two EXRs share
     (``<layer>_var`` layers are the variances the Mitsuba test uses). Returns (layer, result)."""
-    from gipipe import metrics
+    from gipipe.scoring import metrics
 
     if method not in ("blender", "mitsuba"):
         raise GipipeError(f"--image-test {method!r}: expected blender or mitsuba")
@@ -233,7 +233,7 @@ REFERENCE_REPEAT_REL = 1e-4
 # eight: 48-56 %), so the limit sits between, about 5x over the widest spread measured.
 REFERENCE_REPEAT_FRACTION = 0.05
 # A reference fails when more than this fraction of its pixels are outliers (Welch's test at
-# the Sidak level, `gipipe.metrics.compare_estimates`): pixels whose primary ray passes through
+# the Sidak level, `gipipe.scoring.metrics.compare_estimates`): pixels whose primary ray passes through
 # a crease of the geometry may hit either wall on a CPU of another vector width.
 REFERENCE_OUTLIER_FRACTION = 0.02
 
@@ -332,7 +332,7 @@ def gate_folder(out, baseline, rules: ImageRules | None = None) -> GateReport:
     the module doc. Raises `GipipeError` (exit 2) when either cannot be read."""
     import json
 
-    from gipipe import metrics as M
+    from gipipe.scoring import metrics as M
     from gipipe.render import load_reference, read_result
 
     rules = rules or ImageRules()

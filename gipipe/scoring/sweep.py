@@ -1,6 +1,6 @@
 """``gipipe sweep``: what accuracy costs in time.
 
-Scores every preset of every requested backend (the `gipipe.score` job machinery, so a sweep
+Scores every preset of every requested backend (the `gipipe.scoring.score` job machinery, so a sweep
 resumes and shares ``--out`` safely like a score), plus the reference itself at 1, 4, 16, ...
 samples per pixel below its own setting (backend ``reference``, preset ``spp<N>``, another seed,
 never from the cache: their render time is the point). Then:
@@ -8,7 +8,7 @@ never from the cache: their render time is the point). Then:
     DIR/metrics.csv     every row, as `gipipe score` writes it
     DIR/pareto.csv      stage, backend, preset, aov, metric, time_ms, error, on_front,
                         flicker (a shot's: its error is the mean over frames, flicker the
-                        whole shot's `gipipe.temporal` flicker; empty for a single frame),
+                        whole shot's `gipipe.scoring.temporal` flicker; empty for a single frame),
                         bake_ms (the one-off bake, empty when there is none)
     DIR/plots/<stage>_<aov>_<metric>.png / .svg
                         error vs time, log-log: each backend's presets joined (a marker
@@ -36,7 +36,7 @@ from gipipe.io.atomic import atomic_path
 from gipipe.io.outputs import REFERENCE, safe_name
 from gipipe.io.pareto import FILE as PARETO_FILE
 from gipipe.io.pareto import parse_spp, pareto_points, write_pareto
-from gipipe.score import ScoreOptions, ScoreSummary, run_score
+from gipipe.scoring.score import ScoreOptions, ScoreSummary, run_score
 
 log = logging.getLogger("gipipe")
 
@@ -199,7 +199,7 @@ def run_sweep(stages, options: ScoreOptions, console=None, executor=None) -> Swe
     """Score every preset of every backend (and ``options.preset_files``) plus the reference
     ladder; write pareto.csv, plots."""
     from gipipe.backends.registry import available_backends, get_backend
-    from gipipe.score import default_backends
+    from gipipe.scoring.score import default_backends
 
     backends = options.backends or default_backends()
     # an unknown name is left to run_score, which refuses it before any render (or skips it)

@@ -3,7 +3,7 @@ reference over a set of stages, under a time budget per frame (docs/tuning.md).
 
 The error of a setting is the mean over the stages of its AO ``mse_debiased`` on the
 ``surfaces`` region, with its standard error (sqrt(sum se_i^2) / n), exactly as ``gipipe score``
-writes them to metrics.csv: every trial is a `gipipe.score.run_score` job, so the reference is
+writes them to metrics.csv: every trial is a `gipipe.scoring.score.run_score` job, so the reference is
 path traced once per stage (the reference cache, and the job records under ``DIR/trials``) and
 the search renders only the backend; a rerun of the same command resumes.
 
@@ -20,9 +20,9 @@ The search, over `search_space` (the fields the backend tunes, each with the val
 
 The incumbent starts at the ``default`` preset (or the cheapest setting within the budget when
 the default is over it). A setting replaces it only when the paired ranking test of
-``gipipe score``'s rankings.csv (`gipipe.score.rank_pairs` per stage, deltas and standard errors
-combined over the stages as the means are, `gipipe.score.decide_rankings`: Sidak over the
-round's comparisons at `gipipe.score.RANKING_ALPHA`) decides it is better, by more than that
+``gipipe score``'s rankings.csv (`gipipe.scoring.score.rank_pairs` per stage, deltas and standard errors
+combined over the stages as the means are, `gipipe.scoring.score.decide_rankings`: Sidak over the
+round's comparisons at `gipipe.scoring.score.RANKING_ALPHA`) decides it is better, by more than that
 test's practical tolerance (``equivalent``): a difference within the reference's noise is a
 tie, and neither a tie nor an equivalent setting is an improvement. Settings over the budget
 (their mean time per frame over the stages) are tried and listed, never chosen.
@@ -32,7 +32,7 @@ the AO's, and so is the time per frame.
 
 A stage that is a shot (``--frames``, or ``--frames stage``: its time range, `gipipe.shot`) is
 scored per frame: its error is the frames' mean (their standard errors combined as above), and each
-setting's AO flicker over the shot (metrics.csv's ``shot`` row, `gipipe.temporal`) is reported
+setting's AO flicker over the shot (metrics.csv's ``shot`` row, `gipipe.scoring.temporal`) is reported
 beside it. Flicker is not optimised: ``--max-flicker`` only rules settings out, as the budget
 does.
 
@@ -69,7 +69,7 @@ from gipipe.io.csv import cell as _cell
 log = logging.getLogger("gipipe")
 
 AOV = "ao"
-TUNE_REGION = "surfaces"      # the region rankings.csv ranks (`gipipe.score.RANKING_REGIONS`)
+TUNE_REGION = "surfaces"      # the region rankings.csv ranks (`gipipe.scoring.score.RANKING_REGIONS`)
 # Small by default: a tuning run renders every setting on every stage; the reference is path
 # traced once per stage and cached.
 DEFAULT_RESOLUTION = (64, 64)
@@ -264,7 +264,7 @@ def check_options(stages, options: TuneOptions):
     """Bad ``gipipe tune`` input as one line, before anything renders. Returns (backend,
     knobs, stage paths, check paths)."""
     from gipipe.backends.registry import get_backend
-    from gipipe.score import expand_stages
+    from gipipe.scoring.score import expand_stages
 
     backend = get_backend(options.backend)
     if backend.monte_carlo or AOV not in backend.effects:
@@ -317,7 +317,7 @@ def check_options(stages, options: TuneOptions):
 
 
 # --------------------------------------------------------------------------------------------
-# Scoring trials with gipipe.score
+# Scoring trials with gipipe.scoring.score
 # --------------------------------------------------------------------------------------------
 
 class _Scorer:
@@ -329,7 +329,7 @@ class _Scorer:
     time the frames' mean, and its flicker the ``shot`` row's AO flicker."""
 
     def __init__(self, backend, paths: list[Path], out: Path, options: TuneOptions):
-        from gipipe.score import REFERENCE
+        from gipipe.scoring.score import REFERENCE
         from gipipe.shot import shot_units
 
         self.backend, self.paths, self.out, self.options = backend, paths, out, options
@@ -355,8 +355,8 @@ class _Scorer:
         from rich.console import Console
 
         from gipipe.jobs import job_paths
-        from gipipe.score import ScoreOptions, run_score
-        from gipipe.temporal import SHOT_FRAME
+        from gipipe.scoring.score import ScoreOptions, run_score
+        from gipipe.scoring.temporal import SHOT_FRAME
 
         if not trials:
             return 0
@@ -422,7 +422,7 @@ class _Scorer:
 
     def _reference(self, stage: str, frame: str | None):
         """The mean reference this backend's rows were scored against: the materials=diffuse
-        one where score rendered it for a Lambertian backend (`gipipe.score`, Materials)."""
+        one where score rendered it for a Lambertian backend (`gipipe.scoring.score`, Materials)."""
         from gipipe.io.outputs import output_dir
         from gipipe.io.regions import read_regions
         from gipipe.render import load_reference
@@ -441,9 +441,9 @@ class _Scorer:
     def compare(self, challenger: Trial, incumbent: Trial, stages=None) -> dict:
         """The ranking row of ``challenger`` against ``incumbent`` over ``stages`` (names; all
         by default): per stage (per frame of a shot, then their mean, as the errors are)
-        `gipipe.score.rank_pairs`; delta = mean of the stages' deltas (challenger minus
+        `gipipe.scoring.score.rank_pairs`; delta = mean of the stages' deltas (challenger minus
         incumbent), se = sqrt(sum se_i^2) / n, as the trials' errors are combined."""
-        from gipipe.score import rank_pairs
+        from gipipe.scoring.score import rank_pairs
 
         name = self.backend.name
         stages = list(stages or self.stages)
@@ -481,11 +481,11 @@ class _Scorer:
 
 
 def decide(rows: list[dict]) -> list[dict]:
-    """`gipipe.score.decide_rankings` on one round's comparisons (Sidak over them), with the
+    """`gipipe.scoring.score.decide_rankings` on one round's comparisons (Sidak over them), with the
     challenger's ``outcome``: better or worse (decided, and by more than rankings.csv's practical
     tolerance), equivalent (``equivalent``: within that tolerance, 1 % of the larger MSE), or
     tie (not decided: within the reference's noise)."""
-    from gipipe.score import decide_rankings
+    from gipipe.scoring.score import decide_rankings
 
     decide_rankings(rows)
     for row in rows:

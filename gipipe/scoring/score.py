@@ -2,7 +2,7 @@
 
 For each stage: load it, render the reference once (or take it from the reference cache), render
 an independent reference (another seed) to measure the reference's own noise floor, render each
-backend, and for every AOV both produced compute `gipipe.metrics` on all pixels and on a band of
+backend, and for every AOV both produced compute `gipipe.scoring.metrics` on all pixels and on a band of
 ``edge_band_px`` pixels around depth discontinuities. Outputs, all under ``--out DIR``:
 
     DIR/<stage>/<backend>/<preset>/aovs.exr, timings.json, <aov>.png   the output contract
@@ -16,7 +16,7 @@ graph per frame (a `gipipe.shot.ShotFrame` unit: the stage loaded at that time c
 its reference, jobs and records, every path above one ``<frame>`` folder deeper
 (``.../<preset>/f0003/``, ``_jobs/<stage>/<backend>/<preset>/f0003.json``,
 ``DIR/<stage>/regions_f0003.exr``); `shot_rows` then adds the shot's aggregates over frames
-and the flicker of every approximation (`gipipe.temporal`) from what the frames wrote.
+and the flicker of every approximation (`gipipe.scoring.temporal`) from what the frames wrote.
 
 A batch never loses work: `StageJobs` is a stage's job graph, run by `gipipe.jobs` (here or on
 a Dask cluster). Each job (one render and its metrics) is recorded as soon as it finishes,
@@ -29,7 +29,7 @@ at once and no file is half-written. Every path part is `gipipe.io.outputs.safe_
 The reference is two independent renders (seeds s and s + `NOISE_SEED_OFFSET`); every backend
 is scored against their mean (half the variance of either), with the peaks and HDR-FLIP
 exposures taken from that mean over the ``surfaces`` region. Each AOV gets ``mse_debiased`` and
-``mse_stderr`` rows (`gipipe.metrics.mse_debiased`); an MSE row is ``resolved`` when its standard
+``mse_stderr`` rows (`gipipe.scoring.metrics.mse_debiased`); an MSE row is ``resolved`` when its standard
 error is under `RESOLVED_REL_STDERR` of the debiased value (RMSE, PSNR and the debiased rows
 inherit it); relMSE, SMAPE, SSIM and FLIP rows carry a ``noise_band`` (the same metric against
 each reference alone) and are resolved when it is under that fraction of the error. The
@@ -63,8 +63,8 @@ from pathlib import Path
 import numpy as np
 
 from gipipe import __version__
-from gipipe import allocation as A
-from gipipe import metrics as M
+from gipipe.scoring import allocation as A
+from gipipe.scoring import metrics as M
 from gipipe.backends.base import RenderResult
 from gipipe.backends.registry import is_monte_carlo
 from gipipe.errors import GipipeError, StageError
@@ -79,7 +79,7 @@ from gipipe.io.regions import write_regions
 from gipipe.io.scene_warnings import warning_lines, write_warnings
 from gipipe.jobs import (JOBS_DIR, Batch, JobId, job_key, job_lock, read_record, run_local,
                          write_record)
-from gipipe.regions import EDGE_BAND_PX, geometry_regions
+from gipipe.scoring.regions import EDGE_BAND_PX, geometry_regions
 from gipipe.render import load_reference, read_result, render_scene, write_result
 
 log = logging.getLogger("gipipe")
@@ -102,7 +102,7 @@ UNTIL_TIME_BUDGET_S = 600.0     # --until-resolved: default reference time per s
 # --until-resolved adds samples with new seeds; round k of a chain uses seed + k * this offset.
 BATCH_SEED_OFFSET = 2_000_003
 # --until-resolved: where a round's samples go. "adaptive": after the whole-frame pilot, each
-# batch's samples over pixels by the Neyman weights of the open questions (`gipipe.allocation`);
+# batch's samples over pixels by the Neyman weights of the open questions (`gipipe.scoring.allocation`);
 # "whole-frame": every pixel the same spp.
 ALLOCATIONS = ("adaptive", "whole-frame")
 # The GL backends sample each pixel at its centre; a reference that box-filters the pixel
@@ -113,7 +113,7 @@ SCORE_PIXEL_SAMPLING = "centre"
 RANKING_REGIONS = ("surfaces",)   # the regions rankings.csv ranks (GI, not antialiasing)
 PSNR_CAP_DB = 100.0             # identical images: a finite stand-in for +inf (gates reject inf)
 STAGE_SUFFIXES = (".usda", ".usdc", ".usd", ".usdz")
-LEAK_AOV = "indirect"           # the AOV the leak rows measure (gipipe.metrics.leak_metrics)
+LEAK_AOV = "indirect"           # the AOV the leak rows measure (gipipe.scoring.metrics.leak_metrics)
 # Part of every score job's key: a change to the dark region's rule rescores every job.
 LEAK_RULE = (M.LEAK_DARK_FRACTION, M.LEAK_MIN_PIXELS, M.LEAK_MIN_SHARE, M.DARK_NEIGHBOURHOOD_PX)
 
@@ -196,7 +196,7 @@ def received_light(reference: RenderResult) -> np.ndarray:
 def leak_rows(test: np.ndarray, reference: RenderResult, surfaces) -> list[dict]:
     """The ``leak`` and ``leak_rel`` rows (region `metrics.DARK_REGION`) of an indirect image
     against the (mean) reference, none when the stage has no dark region
-    (`gipipe.metrics.dark_region`, of `received_light`). With the reference's ``halves``, each
+    (`gipipe.scoring.metrics.dark_region`, of `received_light`). With the reference's ``halves``, each
     row's ``noise_band`` is the same metric with the dark region taken from each half alone,
     differenced: how much the reference's noise moves the region's edge."""
     values = M.leak_metrics(test, received_light(reference), surfaces)
@@ -1048,7 +1048,7 @@ def rank_pairs(stage: str, renders: dict[tuple[str, str], RenderResult],
     whole family: `decide_rankings`) for every pair of ``renders`` ((backend, preset) -> render)
     per AOV they share with ``reference`` (a mean reference with variance layers) and region.
 
-    delta and its standard error: `gipipe.metrics.mse_delta` against the mean reference. The
+    delta and its standard error: `gipipe.scoring.metrics.mse_delta` against the mean reference. The
     split-reference check measures the delta against each half alone: their difference has 4x
     the variance of delta; where it is more than `SPLIT_Z_LIMIT` standard errors, the variance
     layers understate the noise and ``se`` becomes max(se, |delta_1 - delta_2| / 2)."""
@@ -1286,12 +1286,12 @@ def previous_rows(out: Path) -> tuple[list[dict], list[dict]]:
 
 def shot_rows(out: Path, name: str, frames: list, options: ScoreOptions) -> list[dict]:
     """The rows a shot adds to its frames' rows: `gipipe.shot.shot_aggregates` (``mean`` and
-    ``worst``) and `gipipe.temporal.flicker_rows` for every (backend, preset) scored in every
+    ``worst``) and `gipipe.scoring.temporal.flicker_rows` for every (backend, preset) scored in every
     frame, from what the frames' jobs wrote under ``out`` (so a resumed or distributed run
     measures the same images). frames: (`gipipe.jobs.StageDone`, its rows) in time order."""
     from gipipe.scene import load_stage
     from gipipe.shot import shot_aggregates
-    from gipipe.temporal import frame_geometry, reproject
+    from gipipe.scoring.temporal import frame_geometry, reproject
 
     rows = [row for _, frame_rows in frames for row in frame_rows]
     out_rows = shot_aggregates(rows)
@@ -1342,9 +1342,9 @@ def shot_rows(out: Path, name: str, frames: list, options: ScoreOptions) -> list
 
 def flicker_rows_of(labels, reprojections, geometry, tests: list[RenderResult],
                     references: list[RenderResult]) -> list[dict]:
-    """`gipipe.temporal.flicker_rows` of rendered frames (images and the reference's variance
+    """`gipipe.scoring.temporal.flicker_rows` of rendered frames (images and the reference's variance
     layers from each `RenderResult`), over each frame's surfaces."""
-    from gipipe.temporal import flicker_rows
+    from gipipe.scoring.temporal import flicker_rows
 
     return flicker_rows(labels, reprojections, [g.surfaces for g in geometry],
                         [{k: a.data for k, a in t.aovs.items()} for t in tests],
@@ -1409,7 +1409,7 @@ def until_resolved(stage: StageJobs, run_jobs, console=None) -> tuple[list[dict]
 
 def allocate_batch(renders: dict, reference: RenderResult, spread: dict, regions: dict,
                    rows: list[dict], groups: dict[str, str], budget: int) -> tuple[dict, dict]:
-    """The samples per pixel of one adaptive ``--until-resolved`` batch (`gipipe.allocation`),
+    """The samples per pixel of one adaptive ``--until-resolved`` batch (`gipipe.scoring.allocation`),
     per integrator (``groups``: AOV -> the integrator that renders it, e.g. ``ao``, ``path``:
     `ReferenceBackend.integrator_of`): ``budget`` samples each, over pixels by the Neyman
     weights of its questions, where some question of it is open; the floor alone where none

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from gipipe.errors import StageError
-from gipipe.materialx import (STANDARD_SURFACE_INPUTS, standard_surface_value,
+from gipipe.scene.materialx import (STANDARD_SURFACE_INPUTS, standard_surface_value,
                               standard_surface_values, surface_shader)
 from gipipe.scene.model import Material, Texture
 
@@ -35,7 +35,7 @@ def read_texture_file(path: str, color_space: str, file, prim: str):
     kept as the last channel; one-line `StageError` when it cannot be read."""
     import OpenImageIO as oiio
 
-    from gipipe.textures import open_image
+    from gipipe.scene.textures import open_image
 
     # Colour is read unassociated: OpenImageIO premultiplies a PNG's (or TGA's) colour by its
     # alpha by default, but UsdUVTexture's rgb is the colour as stored, and alpha a separate

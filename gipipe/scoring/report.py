@@ -93,13 +93,13 @@ def build_report(folder: str | Path) -> Path:
         raise GipipeError(f"{csv_path}: no metric rows; nothing was scored into {root}")
     assets = root / "report"
     for name in ASSETS:
-        text = resources.files("gipipe.report_assets").joinpath(name).read_text()
+        text = resources.files("gipipe.scoring.report_assets").joinpath(name).read_text()
         write_text(assets / name, text)
     data = report_data(root, rows)
     # "</" inside a string would end the <script> element; JSON allows "<\/" for it.
     payload = json.dumps(data, separators=(",", ":"), allow_nan=False).replace("</", "<\\/")
     write_text(assets / "data.js", f"window.GIPIPE_REPORT = {payload};\n")
-    page = resources.files("gipipe.report_assets").joinpath("report.html").read_text()
+    page = resources.files("gipipe.scoring.report_assets").joinpath("report.html").read_text()
     path = root / "report.html"
     write_text(path, page)
     return path
