@@ -32,9 +32,12 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from gipipe.scene.effects import EFFECTS, parse_effects
-from gipipe.errors import GipipeError, StageError
 from gipipe.backends.schema import apply as apply_schema
+from gipipe.errors import GipipeError, StageError
+from gipipe.io.atomic import atomic_path
+from gipipe.scene import MAX_RESOLUTION, _stage_settings, load_stage, open_stage
+from gipipe.scene.effects import EFFECTS, parse_effects
+from gipipe.scene.layers import _preflight_layers
 
 DEFAULT_SETTINGS_PATH = "/Render/Settings"
 # Root-layer metadata a sublayering layer must carry over for the composed stage to mean the same.
@@ -66,7 +69,6 @@ def _save(layer, target: Path, into: Path | None) -> None:
     at ``target`` is reloaded so the next composition reads the new file."""
     from pxr import Sdf
 
-    from gipipe.io.atomic import atomic_path
 
     if into is not None:
         stage_path = Path(layer.subLayerPaths[0])
@@ -87,7 +89,6 @@ def _settings_prim(stage):
     """The RenderSettings prim gipipe reads (see `gipipe.scene`), defined when absent."""
     from pxr import Sdf, UsdRender
 
-    from gipipe.scene import _stage_settings
 
     rs = _stage_settings(stage, None)
     if rs is not None:
@@ -159,8 +160,6 @@ def configure(stage_path: str | os.PathLike, *, effects: list[str] | None = None
     """
     from pxr import Sdf
 
-    from gipipe.scene import MAX_RESOLUTION, open_stage
-    from gipipe.scene.layers import _preflight_layers
 
     file = Path(stage_path)
     check_target(file, into, in_place)
@@ -286,8 +285,6 @@ def frame_camera(stage, file: Path, resolution) -> FramedCamera:
     clipping range from the geometry's depths (far / near <= 1e6). Returns the camera."""
     import numpy as np
     from pxr import Gf, Sdf, UsdGeom
-
-    from gipipe.scene import load_stage
 
     # The composed stage as it is now (with this layer's edits), through the loader: its
     # geometry is every instance's as the renderers draw it (invisible prims left out), and

@@ -53,8 +53,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from gipipe import __version__
+from gipipe.backends.gl.context import context_id
 from gipipe.errors import GipipeError
 from gipipe.jobs import Batch, one_line, run_dask
+from gipipe.scene import load_stage
 from gipipe.scoring.score import ScoreOptions, StageJobs, resume_point
 
 CONNECT_TIMEOUT_S = 30     # a scheduler that does not answer in 30 s is not there
@@ -85,7 +87,6 @@ class WorkerStages:
     spp: int | None = None
 
     def __call__(self, path, worker: str) -> StageJobs:
-        from gipipe.scene import load_stage
 
         # path: a stage file, or a `gipipe.shot.ShotFrame` (os.PathLike: its stage file)
         stage_path, out = Path(path), Path(self.options.out)
@@ -116,7 +117,6 @@ def process_state(dask_worker=None) -> dict:
     of the tasks it is executing now."""
     import sys
 
-    from gipipe.backends.gl.context import context_id
 
     variant = getattr(sys.modules.get("mitsuba"), "variant", None)
     try:  # client.run calls this on the event loop, maybe while a job imports mitsuba

@@ -30,7 +30,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
+from gipipe.backends.registry import available_backends, get_backend
 from gipipe.errors import GipipeError
+from gipipe.io.atomic import write_text
+from gipipe.io.outputs import safe_name
 
 SUFFIX = ".toml"
 KEYS = ("backend", "settings")
@@ -51,7 +54,6 @@ class PresetFile:
     @property
     def label(self) -> str:
         """The preset's name in output paths and metrics.csv: the file's stem."""
-        from gipipe.io.outputs import safe_name
 
         return safe_name(self.path.stem)
 
@@ -64,7 +66,6 @@ def is_preset_file(preset: str | None) -> bool:
 def load_preset_file(path: str | Path, backend: str | None = None) -> PresetFile:
     """Read and check the preset file at ``path``; ``backend``: the backend the command renders
     (another one in the file is an error). Raises `PresetFileError` naming the file."""
-    from gipipe.backends.registry import available_backends, get_backend
 
     path = Path(path)
     try:
@@ -141,7 +142,6 @@ def write_preset_file(path: str | Path, backend: str, values: Mapping[str, Any],
                       comments: list[str] = ()) -> Path:
     """Write a preset file (atomically) that `load_preset_file` reads back to ``values``;
     ``comments``: lines written first, each as a ``#`` comment."""
-    from gipipe.io.atomic import write_text
 
     lines = [f"# {line}" for line in comments]
     lines += [f"backend = {toml_value(backend)}", "", "[settings]"]

@@ -28,14 +28,16 @@ from gipipe import __version__
 from gipipe.backends.base import AOV, RenderResult
 from gipipe.backends.registry import available_backends, get_backend
 from gipipe.errors import GipipeError, StageError
-from gipipe.io.aovs import FILE as AOVS_FILE
-from gipipe.io.aovs import is_variance_layer, variance_layer
+from gipipe.io.aovs import FILE as AOVS_FILE, is_variance_layer, variance_layer
 from gipipe.io.atomic import write_json
 from gipipe.io.exr import read_layers, write_layers
 from gipipe.io.outputs import NOISE_BACKEND, REFERENCE, output_dir, safe_name, write_previews
 from gipipe.io.scene_warnings import warning_lines, write_warnings
 from gipipe.io.timings import read_timings, write_timings
+from gipipe.presets import is_preset_file, load_preset_file
+from gipipe.progress import batch_progress
 from gipipe.scene import Scene, load_stage
+from gipipe.shot import stage_shot
 
 log = logging.getLogger("gipipe")
 
@@ -90,8 +92,6 @@ def render_stage(stage: str | Path, backend_name: str, out: str | Path, *, prese
     contract. ``preset`` is a built-in preset's name or a ``.toml`` preset
     file (`gipipe.presets`, labelled by its stem). Returns the folder written: for a shot the
     one holding a folder per frame (``OUT/<stage>/<backend>/<preset>/<frame>/``)."""
-    from gipipe.presets import is_preset_file, load_preset_file
-    from gipipe.shot import stage_shot
 
     if is_preset_file(preset):
         found = load_preset_file(preset, backend_name)
@@ -101,7 +101,6 @@ def render_stage(stage: str | Path, backend_name: str, out: str | Path, *, prese
         raise GipipeError("--time and --frames: give one (a time code, or a shot's frames)")
     from rich.console import Console
 
-    from gipipe.progress import batch_progress
 
     shot = None if time is not None else stage_shot(stage, shot_frames)
     warnings: list[str] = []   # the scene's, over every frame (`gipipe.io.scene_warnings`)

@@ -28,6 +28,8 @@ import numpy as np
 
 from gipipe.errors import GipipeError, StageError
 from gipipe.io.csv import FRAME_AGGREGATES
+from gipipe.scene.layers import open_stage
+from gipipe.scoring.metrics import higher_is_better
 
 log = logging.getLogger("gipipe")
 
@@ -199,7 +201,6 @@ def dynamic_prims(path) -> frozenset[str]:
     one moves with it. `StageError` (one line) when the stage cannot be opened."""
     from pxr import Usd
 
-    from gipipe.scene.layers import open_stage
 
     stage = open_stage(path)
     found = set()
@@ -278,7 +279,6 @@ def stage_shot(path: str | Path, frames: str | None = None) -> Shot | None:
     naming it)."""
     if frames is not None and frames != STAGE_RANGE:
         return Shot(parse_frames(frames), "--frames")
-    from gipipe.scene.layers import open_stage
 
     stage = open_stage(Path(path))
     found = _time_range(stage, path)
@@ -306,7 +306,6 @@ def shot_aggregates(rows: list[dict]) -> list[dict]:
     frames; ``resolved`` only when every frame is) and a ``worst`` row (the worst frame's value:
     the lowest PSNR / SSIM, the highest of any other metric, with that frame's ``resolved`` and
     ``noise_band``). Other columns come from the first frame's row; ``time_ms`` is the mean."""
-    from gipipe.scoring.metrics import higher_is_better
 
     groups: dict[tuple, list[dict]] = {}
     for row in rows:

@@ -65,7 +65,8 @@ from typing import Any, ClassVar, Mapping
 import numpy as np
 
 from gipipe.backends.registry import available_backends, get_backend
-from gipipe.errors import GipipeError, SettingsError, StageError
+from gipipe.errors import BackendUnavailable, GipipeError, SettingsError, StageError
+from gipipe.llvm import LLVMNotFound, require_libllvm
 
 AOV_NAMES = ("ao", "direct", "indirect", "emission", "beauty")
 SCALAR_AOVS = frozenset({"ao"})
@@ -606,8 +607,6 @@ def require_ray_tracing(backend: str, modules: tuple[str, ...] = ("mitsuba",)) -
     Mitsuba runs before its GL view's own (`gipipe.backends.gl.context.get_context`)."""
     import importlib
 
-    from gipipe.errors import BackendUnavailable
-    from gipipe.llvm import LLVMNotFound, require_libllvm
 
     try:
         require_libllvm()

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gipipe.errors import GipipeError
+from gipipe.scene.lights import _sh9
 
 SH_COEFFICIENTS = 9
 
@@ -62,7 +63,6 @@ class ProbeView:
     def irradiance(self, normals: np.ndarray, which=slice(None)) -> np.ndarray:
         """E(n) (m, v, 3) of the probes ``which`` (an index or mask selecting m of them) at unit
         directions ``normals`` (v, 3)."""
-        from gipipe.scene.lights import _sh9
 
         basis = _sh9(np.asarray(normals, np.float64))                        # (v, 9)
         return np.einsum("vk,mkc->mvc", basis, self.irradiance_sh[which])

@@ -34,6 +34,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from gipipe.backends.base import STAGE_ATTRIBUTES, Declaration, _hints, camel_case
+from gipipe.backends.registry import available_backends, get_backend
+from gipipe.io.atomic import write_text
+from gipipe.scene.effects import EFFECTS
+
 API_NAME = "GipipeRenderSettingsAPI"       # the schema identifier: what a prim's apiSchemas say
 # Its TfType, which must differ from the identifier (the identifier is the type's alias under
 # UsdSchemaBase, and a type cannot alias its own name): usdGenSchema names it libraryPrefix +
@@ -84,8 +89,6 @@ class SchemaAttribute:
 
 def stage_attribute_specs() -> list[SchemaAttribute]:
     """The attributes of `_STAGE_ATTRIBUTE_SPECS`, in `STAGE_ATTRIBUTES` order."""
-    from gipipe.backends.base import STAGE_ATTRIBUTES
-    from gipipe.scene.effects import EFFECTS
 
     missing = set(STAGE_ATTRIBUTES) ^ set(_STAGE_ATTRIBUTE_SPECS)
     if missing:   # a new stage attribute needs its type and doc here
@@ -114,8 +117,6 @@ def setting_doc(declared, default) -> str:
 def backend_attribute_specs(name: str) -> list[SchemaAttribute]:
     """``gipipe:<name>:<camelCase>`` of every stage-settable field of backend ``name``'s
     `Settings` (`gipipe.backends.base.Settings.from_stage` reads them), in field order."""
-    from gipipe.backends.base import Declaration, _hints, camel_case
-    from gipipe.backends.registry import get_backend
 
     settings = get_backend(name).Settings
     declared, hints = settings.declarations(), _hints(settings)
@@ -136,7 +137,6 @@ def backend_attribute_specs(name: str) -> list[SchemaAttribute]:
 def schema_attributes() -> list[SchemaAttribute]:
     """Every property of the schema: the stage attributes, then each registered backend's
     settings (sorted by backend)."""
-    from gipipe.backends.registry import available_backends
 
     out = stage_attribute_specs()
     for name in sorted(available_backends()):
@@ -191,7 +191,6 @@ def plug_info_text() -> str:
 
 def write_schema(folder: Path = SCHEMA_DIR) -> list[Path]:
     """Write ``plugInfo.json`` and ``generatedSchema.usda`` into ``folder``; their paths."""
-    from gipipe.io.atomic import write_text
 
     folder.mkdir(parents=True, exist_ok=True)
     written = [folder / "plugInfo.json", folder / "generatedSchema.usda"]

@@ -14,9 +14,29 @@ from typing import Optional
 
 import typer
 
+from gipipe.backends.gl.shadow_cache import budget_bytes
+from gipipe.backends.registry import available_backends, get_backend
+from gipipe.backends.schema import SCHEMA_DIR
+from gipipe.cli.doctor import check
+from gipipe.cli.info import resolution_text, stage_info
+from gipipe.cli.preview import preview_stage
+from gipipe.configure import configure as configure_layer
+from gipipe.distributed import run_on_cluster
 from gipipe.errors import GipipeError
-from gipipe.scoring.tune import (DEFAULT_MAX_EVALS, DEFAULT_RESOLUTION,  # light: imports no renderer
-                         DEFAULT_SPP)
+from gipipe.presets import is_preset_file, score_presets
+from gipipe.progress import once_per_run
+from gipipe.render import flag_overrides, render_stage
+from gipipe.scene import load_stage
+from gipipe.scoring.ci_outputs import write_junit, write_summary
+from gipipe.scoring.gate import (CSV_GATE_RETIRED, gate_folder, gate_images, load_image_rules,
+                                 print_gate, print_image_gate, write_folder_baseline)
+from gipipe.scoring.report import build_report
+from gipipe.scoring.score import (ALLOCATIONS, ScoreOptions, default_backends, print_summary,
+                                  run_score)
+from gipipe.scoring.sweep import run_sweep
+from gipipe.scoring.tune import (DEFAULT_MAX_EVALS, DEFAULT_RESOLUTION, DEFAULT_SPP, TuneOptions,
+                                 print_tune, run_tune)
+from gipipe.shot import parse_frames
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Score real-time GI approximations against path-traced references.")
@@ -62,8 +82,6 @@ def info(stage: Path = StageArg, json_out: bool = typer.Option(False, "--json", 
 
     A stage without any camera can still be inspected (camera: null); rendering needs one.
     """
-    from gipipe.cli.info import resolution_text, stage_info
-    from gipipe.scene import load_stage
 
     scene = load_stage(stage, time=time, camera=camera, resolution=parse_resolution(resolution),
                        require_camera=False)
@@ -127,7 +145,6 @@ def configure(stage: Path = StageArg,
     """Write gipipe's settings onto the stage's RenderSettings prim (created when absent):
     into a new layer (--into) or, only when asked, the stage itself (--in-place). Prints the
     layer written, and with --frame the camera it made."""
-    from gipipe.configure import configure as configure_layer
 
     tokens = None if effects is None else [t.strip() for t in effects.split(",") if t.strip()]
     written = configure_layer(stage, effects=tokens, ao_radius=ao_radius, camera=camera,
@@ -142,7 +159,6 @@ def configure(stage: Path = StageArg,
 def schema_path():
     """The folder of gipipe's codeless USD API schema (GipipeRenderSettingsAPI): add it to
     PXR_PLUGINPATH_NAME so usdview, Houdini and other USD tools know gipipe's attributes."""
-    from gipipe.backends.schema import SCHEMA_DIR
 
     typer.echo(str(SCHEMA_DIR))
 
@@ -158,7 +174,6 @@ def preview(stage: Path = StageArg,
                                         "irradiance, invalid ones as red crosses.")):
     """An overview picture: geometry seen from outside the camera, its frustum, light gizmos,
     back-facing (orange) and flipped-normal (magenta) triangles."""
-    from gipipe.cli.preview import preview_stage
 
     written = preview_stage(stage, out, window_size=parse_resolution(size), time=time,
                             camera=camera, probes=probes)
@@ -187,9 +202,7 @@ def render(stage: Path = StageArg,
                                                         help="Override a setting: KEY=VALUE.")):
     """Render a stage: writes OUT/<stage>/<backend>/<preset>/aovs.exr and timings.json (a
     shot: OUT/<stage>/<backend>/<preset>/<frame>/ per frame; --time wins over the shot)."""
-    from gipipe.render import render_stage
 
-    from gipipe.render import flag_overrides
 
     overrides = parse_overrides(settings)
     overrides.update(flag_overrides(backend, {"--spp": spp, "--target-error": target_error,
@@ -203,7 +216,6 @@ def render(stage: Path = StageArg,
 def backends():
     """List the registered backends, their presets and the effects they produce (whether each
     can run on this machine: gipipe doctor)."""
-    from gipipe.backends.registry import available_backends, get_backend
 
     for name in sorted(available_backends()):
         try:
@@ -222,7 +234,6 @@ def doctor(backends_: Optional[str] = typer.Option(
            json_out: bool = typer.Option(False, "--json", help="JSON output.")):
     """Whether each backend can run here, and why not: EGL / OpenGL, libLLVM, Mitsuba,
     xatlas, Chromium (the report's browser tests). Exit 1 when a checked backend cannot run."""
-    from gipipe.cli.doctor import check
 
     report = check(_backend_list(backends_))
     if json_out:
@@ -251,7 +262,6 @@ def _executor(scheduler: str | None):
     (`gipipe.distributed.run_on_cluster`), or None (this process; Dask is never imported)."""
     if scheduler is None:
         return None
-    from gipipe.distributed import run_on_cluster   # imports Dask
 
     return run_on_cluster
 
@@ -308,7 +318,6 @@ def _check_until(until: bool, time_budget, backends, allocation=None) -> str:
     the allocation (default adaptive)."""
     import math
 
-    from gipipe.scoring.score import ALLOCATIONS
 
     if allocation is not None:
         if not until:
@@ -325,7 +334,6 @@ def _check_until(until: bool, time_budget, backends, allocation=None) -> str:
     if not until:
         return allocation
     if backends is not None:
-        from gipipe.backends.registry import available_backends
 
         approximations = [b for b in dict.fromkeys(backends) if b != "reference"]
         if len(approximations) < 2:
@@ -365,8 +373,6 @@ def score(stages: list[Path] = typer.Argument(..., help="USD stages or folders o
     """Score backends against the reference: OUT/metrics.csv, error EXRs and heat maps.
 
     Rerunning the same command resumes: finished jobs are not recomputed."""
-    from gipipe.presets import is_preset_file, score_presets
-    from gipipe.scoring.score import ScoreOptions, print_summary, run_score
 
     if spp is not None and spp < 1:
         raise GipipeError(f"--spp {spp}: must be >= 1")
@@ -377,7 +383,6 @@ def score(stages: list[Path] = typer.Argument(..., help="USD stages or folders o
         preset = None
     allocation = _check_until(until, time_budget, backends, allocation)
     if frames is not None:
-        from gipipe.shot import parse_frames
 
         parse_frames(frames)   # bad --frames: one line before any stage is opened
     options = ScoreOptions(out=out, backends=backends, preset=preset, presets=presets,
@@ -411,9 +416,6 @@ def sweep(stages: list[Path] = typer.Argument(..., help="USD stages or folders o
           allocation: Optional[str] = AllocationOpt,
           skip_unavailable: bool = SkipUnavailableOpt):
     """Accuracy vs time: every preset, the reference at 1, 4, 16... spp; pareto.csv + plots."""
-    from gipipe.presets import is_preset_file, score_presets
-    from gipipe.scoring.score import ScoreOptions, default_backends, print_summary
-    from gipipe.scoring.sweep import run_sweep
 
     if spp is not None and spp < 1:
         raise GipipeError(f"--spp {spp}: must be >= 1")
@@ -426,7 +428,6 @@ def sweep(stages: list[Path] = typer.Argument(..., help="USD stages or folders o
                               "--preset adds preset files (FILE.toml)")
         _, _, files = score_presets(preset_files, backends or default_backends())
     if frames is not None:
-        from gipipe.shot import parse_frames
 
         parse_frames(frames)   # bad --frames: one line before any stage is opened
     options = ScoreOptions(out=out, backends=backends, preset_files=files,
@@ -473,7 +474,6 @@ def tune(stages: list[Path] = typer.Argument(..., help="USD stages (or folders) 
     budget; writes OUT/<backend>-tuned.toml (for --preset FILE) and OUT/tune.csv.
 
     Rerunning the same command resumes: settings already scored are not rendered again."""
-    from gipipe.scoring.tune import TuneOptions, print_tune, run_tune
 
     names = None if fields is None else tuple(f.strip() for f in fields.split(",") if f.strip())
     options = TuneOptions(out=out, backend=backend, budget_ms=budget_ms, fields=names,
@@ -486,7 +486,6 @@ def tune(stages: list[Path] = typer.Argument(..., help="USD stages (or folders) 
 @app.command()
 def report(folder: Path = typer.Argument(..., help="Output folder of gipipe score / sweep.")):
     """Write FOLDER/report.html (offline: images are the PNGs in FOLDER)."""
-    from gipipe.scoring.report import build_report
 
     typer.echo(str(build_report(folder)))
 
@@ -511,10 +510,8 @@ def gate(metrics: Path = typer.Argument(..., help="A score folder (its images ag
          report_url: Optional[str] = typer.Option(None, "--report-url", help="Link the summary's "
                                                   "rows to this report page.")):
     """CI regression gate: exit 0 pass, 1 a change / NaN / missing job, 2 bad input."""
-    from gipipe.scoring.gate import print_gate, print_image_gate
 
     if image_test is not None:
-        from gipipe.scoring.gate import gate_images
 
         if junit is not None or summary is not None:
             raise GipipeError("--junit and --summary report the folder gate; they do not "
@@ -523,8 +520,6 @@ def gate(metrics: Path = typer.Argument(..., help="A score folder (its images ag
         results = gate_images(metrics, baseline, image_test)
         print_image_gate(results)
         raise typer.Exit(0 if all(r.passed for _, r in results) else 1)
-    from gipipe.scoring.gate import CSV_GATE_RETIRED, gate_folder, load_image_rules, \
-        write_folder_baseline
 
     if not metrics.is_dir():
         raise GipipeError(CSV_GATE_RETIRED.format(path=metrics) if metrics.suffix == ".csv"
@@ -535,7 +530,6 @@ def gate(metrics: Path = typer.Argument(..., help="A score folder (its images ag
     report = gate_folder(metrics, baseline, load_image_rules(rules))
     print_gate(report, metrics, baseline)
     if junit is not None or summary is not None:
-        from gipipe.scoring.ci_outputs import write_junit, write_summary
 
         if junit is not None:
             write_junit(junit, report)
@@ -568,10 +562,8 @@ def main(argv: list[str] | None = None) -> int:
     """Console entry point: one-line errors with exit code 2, never a traceback."""
     logging.basicConfig(level=os.environ.get("GIPIPE_LOG", "INFO"), format="gipipe: %(message)s",
                         stream=sys.stderr)
-    from gipipe.progress import once_per_run
 
     try:
-        from gipipe.backends.gl.shadow_cache import budget_bytes
 
         budget_bytes()   # a bad $GIPIPE_SHADOW_CACHE_MB is named before any work
         # Without standalone mode click returns (not raises) the code of a `typer.Exit`.

@@ -21,7 +21,13 @@ import platform
 import sys
 from dataclasses import asdict, dataclass
 
+from gipipe import __version__
+from gipipe.backends.gl.context import get_context
+from gipipe.backends.mitsuba.translate import DEFAULT_VARIANT, set_variant
+from gipipe.backends.registry import available_backends, get_backend
+from gipipe.browser import INSTALL_COMMAND, find_chromium
 from gipipe.errors import BackendUnavailable, GipipeError
+from gipipe.llvm import MIN_LLVM_MAJOR, LLVMNotFound, llvm_major, require_libllvm
 
 
 @dataclass(frozen=True)
@@ -43,7 +49,6 @@ def _one_line(text) -> str:
 def probe_opengl() -> Finding:
     """A headless OpenGL 4.3 context through EGL (`gipipe.backends.gl.context.get_context`)."""
     try:
-        from gipipe.backends.gl.context import get_context
 
         ctx = get_context()
     except BackendUnavailable as exc:
@@ -55,7 +60,6 @@ def probe_opengl() -> Finding:
 
 def probe_libllvm() -> Finding:
     """The libLLVM Dr.Jit will load (`gipipe.llvm.require_libllvm`)."""
-    from gipipe.llvm import MIN_LLVM_MAJOR, LLVMNotFound, llvm_major, require_libllvm
 
     try:
         path = require_libllvm()
@@ -69,7 +73,6 @@ def probe_libllvm() -> Finding:
 def probe_mitsuba(llvm: Finding | None = None) -> Finding:
     """The reference's default Mitsuba variant set and a Dr.Jit kernel evaluated in it. Not
     tried without a usable libLLVM (``llvm``): drjit would abort the process in LLVM 15."""
-    from gipipe.backends.mitsuba.translate import DEFAULT_VARIANT
 
     llvm = llvm or probe_libllvm()
     if DEFAULT_VARIANT.startswith("llvm") and not llvm.ok:
@@ -85,7 +88,6 @@ def probe_mitsuba(llvm: Finding | None = None) -> Finding:
         return Finding("Mitsuba", False, f"variant {DEFAULT_VARIANT} is not in this build "
                                          f"(it has {', '.join(mi.variants())})")
     try:
-        from gipipe.backends.mitsuba.translate import set_variant
 
         set_variant(DEFAULT_VARIANT)
         doubled = mi.Float([1.0, 2.0, 3.0]) * 2.0     # traced, compiled by LLVM, evaluated
@@ -111,7 +113,6 @@ def probe_xatlas() -> Finding:
 
 def probe_chromium() -> Finding:
     """The Chromium the report's browser tests drive (`gipipe.browser.find_chromium`)."""
-    from gipipe.browser import INSTALL_COMMAND, find_chromium
 
     path = find_chromium()
     if path is None:
@@ -129,7 +130,6 @@ def components() -> list[Finding]:
 def backend_findings(names=None) -> list[Finding]:
     """Each backend's `Backend.check_available` (all registered ones, sorted, by default);
     an unknown name is a `GipipeError` listing the registered ones."""
-    from gipipe.backends.registry import available_backends, get_backend
 
     registered = available_backends()
     names = sorted(registered) if names is None else list(dict.fromkeys(names))
@@ -186,7 +186,6 @@ class Report:
 
 
 def platform_line() -> str:
-    from gipipe import __version__
 
     return (f"gipipe {__version__}, Python {platform.python_version()} on {platform.system()} "
             f"{platform.machine()} ({sys.executable})")

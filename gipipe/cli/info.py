@@ -1,8 +1,8 @@
 """What ``gipipe info`` reports about a loaded stage (JSON-ready)."""
 from __future__ import annotations
 
+from gipipe.scene import Scene, open_stage
 from gipipe.scene.effects import EFFECTS
-from gipipe.scene import Scene
 
 
 def camera_info(cam) -> dict | None:
@@ -26,7 +26,6 @@ def resolution_source(scene: Scene, flag: bool = False) -> str | None:
         return "flag"
     if scene.settings.prim is None:
         return "default"
-    from gipipe.scene import open_stage
 
     stage = open_stage(scene.path)      # held: a prim of a collected stage is expired
     prim = stage.GetPrimAtPath(scene.settings.prim)

@@ -36,7 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
+from gipipe.backends.registry import available_backends, get_backend
 from gipipe.errors import GipipeError
+from gipipe.scene import load_stage
 
 BACK_FACING_RGB = (1.0, 0.55, 0.0)   # orange
 FLIPPED_RGB = (1.0, 0.0, 1.0)        # magenta
@@ -246,7 +248,6 @@ def probe_glyphs(view, radius: float | None = None, diagonal: float = 1.0) -> Pr
 def probes_of(scene):
     """The `ProbeView` of the first registered backend (by name) that declares ``probe_view``,
     with its default preset's settings for ``scene``; `GipipeError` when none does."""
-    from gipipe.backends.registry import available_backends, get_backend
 
     for name in sorted(available_backends()):
         try:
@@ -297,7 +298,6 @@ def preview_stage(stage_path: str | os.PathLike, out: str | os.PathLike, *,
 
     _check_png(out)
     if probes is True:
-        from gipipe.scene import load_stage
 
         probes = probes_of(load_stage(stage_path, time=time, camera=camera,
                                       require_camera=False))
@@ -317,7 +317,6 @@ def _preview_in_this_process(stage_path: str | os.PathLike, out: str | os.PathLi
                              window_size: tuple[int, int] = (960, 720), time: float | None = None,
                              camera: str | None = None, probes=None) -> Path:
     os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
-    from gipipe.scene import load_stage
 
     scene = load_stage(stage_path, time=time, camera=camera, require_camera=False)
     out = _check_png(out)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 from pxr import UsdGeom, UsdShade
 
+from gipipe.scene.materials import apply_primvar_inputs, read_preview_surface
 from gipipe.scene.model import Material
 
 
@@ -55,10 +56,6 @@ class _MaterialBinding:
         """Index of the material ``index`` with its UsdPrimvarReader inputs read on ``prim``
         (constant, or averaged with a warning when it varies; inherited from an ancestor as
         constant primvars are). Meshes with equal values share one material."""
-        # here, not at the top: gipipe.scene.materials imports gipipe.scene.model, whose package
-        # (gipipe.scene) imports this module first
-        from gipipe.scene.materials import apply_primvar_inputs
-
         base = self.materials[index]
         api = UsdGeom.PrimvarsAPI(prim)
         values = {}
@@ -109,8 +106,4 @@ class _MaterialBinding:
         return name
 
     def _read_material(self, material) -> Material:
-        # here, not at the top: gipipe.scene.materials imports gipipe.scene.model, whose package
-        # (gipipe.scene) imports this module first
-        from gipipe.scene.materials import read_preview_surface
-
         return read_preview_surface(material, self.time, self.file, self.warnings)

@@ -9,6 +9,7 @@ from pxr import UsdGeom, UsdLux
 
 from gipipe.errors import StageError
 from gipipe.scene.lights import Light, LightInputs, radiometric
+from gipipe.scene.materials import read_texture_file
 
 
 def _with_radiometry(shape: Light, inputs: LightInputs) -> Light:
@@ -123,10 +124,6 @@ class _LightPrims:
 
     def _light_texture_rgb(self, resolved: str, path: str) -> np.ndarray:
         """(h, w, 3) float64 linear, >= 0, of a light's texture file (grey ones repeated)."""
-        # here, not at the top: gipipe.scene.materials imports gipipe.scene.model, whose package
-        # (gipipe.scene) imports this module first
-        from gipipe.scene.materials import read_texture_file
-
         image = read_texture_file(resolved, "auto", self.file, path)
         rgb = image[..., :3] if image.shape[2] >= 3 else np.repeat(image[..., :1], 3, axis=2)
         return np.clip(np.asarray(rgb, np.float64), 0.0, None)

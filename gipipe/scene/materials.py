@@ -8,8 +8,9 @@ import numpy as np
 
 from gipipe.errors import StageError
 from gipipe.scene.materialx import (STANDARD_SURFACE_INPUTS, standard_surface_value,
-                              standard_surface_values, surface_shader)
+                                    standard_surface_values, surface_shader)
 from gipipe.scene.model import Material, Texture
+from gipipe.scene.textures import open_image
 
 MAX_TEXTURE_FACTOR = 1e30   # |scale|, |bias| of a UsdUVTexture: products stay finite in float32
 # Inputs whose textures are read but not sampled per pixel: the material takes the mean.
@@ -34,8 +35,6 @@ def read_texture_file(path: str, color_space: str, file, prim: str):
     """(h, w, c) float32 linear image, colour unassociated (not multiplied by alpha), alpha
     kept as the last channel; one-line `StageError` when it cannot be read."""
     import OpenImageIO as oiio
-
-    from gipipe.scene.textures import open_image
 
     # Colour is read unassociated: OpenImageIO premultiplies a PNG's (or TGA's) colour by its
     # alpha by default, but UsdUVTexture's rgb is the colour as stored, and alpha a separate

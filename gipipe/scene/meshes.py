@@ -11,9 +11,10 @@ import numpy as np
 from pxr import UsdGeom, UsdLux, UsdShade, Vt
 
 from gipipe.errors import StageError
-from gipipe.scene.lights import LightInputs, radiometric
 from gipipe.scene.geometry import (_cull_zero_area, _expand, _normalise, _primvar,
                                    _split_by_material, _Topology, fan_triangulate)
+from gipipe.scene.gprims import tessellate_gprim
+from gipipe.scene.lights import LightInputs, radiometric
 from gipipe.scene.model import Mesh, _per_corner
 
 # What a mesh's points may be authored as (point3f[] in the schema; double and half read too).
@@ -321,7 +322,6 @@ class _MeshReader:
 
     def _gprim_mesh(self, prim, material: int) -> Mesh:
 
-        from gipipe.scene.gprims import tessellate_gprim
 
         positions, normals = tessellate_gprim(prim, self.time, self.file)
         cross, area2, keep = _cull_zero_area(positions)

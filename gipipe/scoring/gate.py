@@ -52,6 +52,8 @@ from pathlib import Path
 
 import numpy as np
 
+from gipipe import __version__
+from gipipe.backends.registry import get_backend, is_monte_carlo
 from gipipe.errors import GipipeError
 from gipipe.io.aovs import is_variance_layer, variance_layer
 from gipipe.io.atomic import write_json
@@ -59,6 +61,8 @@ from gipipe.io.csv import read_metrics
 from gipipe.io.exr import read_layers, write_layers
 from gipipe.io.outputs import NOISE_BACKEND, REFERENCE, output_dir, safe_name
 from gipipe.io.regions import read_regions
+from gipipe.render import load_reference, read_result
+from gipipe.scoring import metrics, metrics as M
 
 # One line, so that a CI log that ran the retired command says what to run instead.
 CSV_GATE_RETIRED = (
@@ -119,7 +123,6 @@ class GateReport:
 def gate_images(test_path, reference_path, method: str) -> list[tuple[str, "object"]]:
     """Apply `gipipe.scoring.metrics.blender_gate` or `mitsuba_gate` to every layer the two EXRs share
     (``<layer>_var`` layers are the variances the Mitsuba test uses). Returns (layer, result)."""
-    from gipipe.scoring import metrics
 
     if method not in ("blender", "mitsuba"):
         raise GipipeError(f"--image-test {method!r}: expected blender or mitsuba")
@@ -256,7 +259,6 @@ def _biased_references(out: Path, preset: str) -> list[Finding]:
 
 
 def _is_monte_carlo(backend: str) -> bool:
-    from gipipe.backends.registry import get_backend, is_monte_carlo
 
     try:
         return is_monte_carlo(get_backend(backend))
@@ -302,8 +304,6 @@ def write_folder_baseline(out, baseline, reference_preset: str = "default") -> P
     stages or jobs no longer scored are removed."""
     import shutil
 
-    from gipipe import __version__
-    from gipipe.render import load_reference, read_result
 
     out, baseline = Path(out), Path(baseline)
     jobs = _scored_jobs(out)
@@ -332,8 +332,6 @@ def gate_folder(out, baseline, rules: ImageRules | None = None) -> GateReport:
     the module doc. Raises `GipipeError` (exit 2) when either cannot be read."""
     import json
 
-    from gipipe.scoring import metrics as M
-    from gipipe.render import load_reference, read_result
 
     rules = rules or ImageRules()
     out, baseline = Path(out), Path(baseline)

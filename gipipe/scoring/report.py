@@ -57,10 +57,8 @@ from gipipe.io.atomic import write_text
 from gipipe.io.csv import FRAME_AGGREGATES, SHOT_FRAME, read_metrics
 from gipipe.io.exr import read_layers
 from gipipe.io.outputs import NOISE_BACKEND, REFERENCE, output_dir, safe_name
-from gipipe.io.pareto import FILE as PARETO_FILE
-from gipipe.io.pareto import pareto_points, read_pareto
-from gipipe.io.rankings import FILE as RANKINGS_FILE
-from gipipe.io.rankings import read_rankings
+from gipipe.io.pareto import FILE as PARETO_FILE, pareto_points, read_pareto
+from gipipe.io.rankings import FILE as RANKINGS_FILE, read_rankings
 from gipipe.io.scene_warnings import read_warnings
 
 AOV_ORDER = ("ao", "direct", "indirect", "emission", "beauty")
@@ -172,7 +170,6 @@ def _stage_data(root: Path, stage: str, rows: list[dict], pareto: list[dict],
     reference = output_dir(root, stage, REFERENCE, "default", image_frame)
     reference_settings = {}
     if (reference / AOVS_FILE).exists():
-        from gipipe.io.exr import read_layers
 
         try:
             _, meta = read_layers(reference / AOVS_FILE)

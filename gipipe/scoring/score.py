@@ -63,24 +63,29 @@ from pathlib import Path
 import numpy as np
 
 from gipipe import __version__
-from gipipe.scoring import allocation as A
-from gipipe.scoring import metrics as M
 from gipipe.backends.base import RenderResult
-from gipipe.backends.registry import is_monte_carlo
+from gipipe.backends.mitsuba.reference import MAX_SPP, PixelMoments, relative_standard_error
+from gipipe.backends.registry import available_backends, get_backend, is_monte_carlo
 from gipipe.errors import GipipeError, StageError
 from gipipe.io.aovs import FILE as AOVS_FILE
+from gipipe.io.atomic import atomic_path
 from gipipe.io.csv import read_metrics, write_metrics
 from gipipe.io.exr import write_layers
 from gipipe.io.outputs import NOISE_BACKEND, REFERENCE, output_dir, safe_name, write_png
 from gipipe.io.pareto import spp_label
-from gipipe.io.rankings import FILE as RANKINGS_FILE
-from gipipe.io.rankings import read_rankings, write_rankings
+from gipipe.io.rankings import FILE as RANKINGS_FILE, read_rankings, write_rankings
 from gipipe.io.regions import write_regions
 from gipipe.io.scene_warnings import warning_lines, write_warnings
 from gipipe.jobs import (JOBS_DIR, Batch, JobId, job_key, job_lock, read_record, run_local,
                          write_record)
+from gipipe.progress import batch_progress
+from gipipe.render import (load_reference, no_effects_message, read_result, render_scene,
+                           write_result)
+from gipipe.scene import load_stage
+from gipipe.scoring import allocation as A, metrics as M
 from gipipe.scoring.regions import EDGE_BAND_PX, geometry_regions
-from gipipe.render import load_reference, read_result, render_scene, write_result
+from gipipe.scoring.temporal import flicker_rows, frame_geometry, reproject
+from gipipe.shot import ShotFrame, shot_aggregates, shot_units
 
 log = logging.getLogger("gipipe")
 
@@ -253,7 +258,6 @@ def reference_rel_stderr(reference: RenderResult,
     From the reference's own variance layer when it has one; else from the independent second
     render, whose difference has twice the variance: var ~ (r1 - r2)^2 / 2 per pixel.
     """
-    from gipipe.backends.mitsuba.reference import relative_standard_error
 
     out = {}
     for aov, y in reference.images.items():
@@ -351,7 +355,6 @@ def expand_stages(stages) -> list[Path]:
 
 
 def default_backends() -> tuple[str, ...]:
-    from gipipe.backends.registry import available_backends
 
     return tuple(sorted(n for n in available_backends() if n != REFERENCE))
 
@@ -377,10 +380,6 @@ def check_requests(stages, options: ScoreOptions) -> tuple[list, ScoreOptions, l
     out by `StageJobs.jobs`, one log line each; a ``--preset`` that no backend has is an error.
     With ``options.scheduler`` the stages are not opened here (the workers read them; the client
     need not see them): a stage the workers cannot read fails as a job."""
-    from gipipe.backends.registry import available_backends, get_backend
-    from gipipe.render import no_effects_message
-    from gipipe.scene import load_stage
-    from gipipe.shot import shot_units
 
     skipped: list[str] = []
 
@@ -454,7 +453,6 @@ class StageJobs:
     reference and its noise twin; then one job per backend preset (and the noise floor)."""
 
     def __init__(self, path: Path, options: ScoreOptions, scene=None):
-        from gipipe.scene import load_stage
 
         # path: a stage file, or a `gipipe.shot.ShotFrame` (one frame of a shot: its time code
         # is loaded, its label joins every job and output path)
@@ -512,7 +510,6 @@ class StageJobs:
                       self.options.edge_band_px)
 
     def _reference_settings(self, seed_offset: int = 0, spp: int | None = None):
-        from gipipe.backends.registry import get_backend
 
         backend = get_backend(REFERENCE)
         backend.check_available()
@@ -537,7 +534,6 @@ class StageJobs:
         """A backend's settings for ``preset`` and ``options.overrides``, with ``--seed`` as the
         seed of a Monte Carlo backend (`is_monte_carlo`: bake; a screen-space backend's seed
         picks a fixed sample pattern, part of what is scored, and stays)."""
-        from gipipe.backends.registry import get_backend
 
         found = get_backend(backend)
         settings = found.settings_for(preset, self.scene,
@@ -686,8 +682,6 @@ class StageJobs:
         read back from ``DIR/_jobs/<stage>/reference/pixels-<key>.json`` and its
         ``moments.npz`` (`PixelMoments`: counts and float64 sums), or rendered and recorded.
         Its render seconds count towards the time budget when read back too."""
-        from gipipe.backends.mitsuba.reference import PixelMoments
-        from gipipe.backends.registry import get_backend
 
         memo = (settings.replace(spp=1).to_json(), index)
         if memo in self.batches:
@@ -744,7 +738,6 @@ class StageJobs:
                 seconds = self.reference_seconds   # reading the pilot back is not render time
                 counts, questions = self._allocate(index)
                 self.reference_seconds = seconds
-                from gipipe.io.atomic import atomic_path
 
                 path.parent.mkdir(parents=True, exist_ok=True)
                 with atomic_path(path) as tmp, open(tmp, "wb") as handle:
@@ -756,7 +749,6 @@ class StageJobs:
 
     def _allocate(self, index: int) -> tuple[dict[str, np.ndarray], dict]:
         """`allocate_batch` for batch ``index`` from the score folder (see `_allocation`)."""
-        from gipipe.backends.registry import get_backend
 
         options = self.options
         first_spp = options.spp or UNTIL_START_SPP
@@ -833,7 +825,6 @@ class StageJobs:
     def reference_for(self, backend: str) -> tuple[RenderResult, str]:
         """(reference, its ``reference_materials`` label) that ``backend`` is scored against
         (module doc, Materials)."""
-        from gipipe.backends.registry import get_backend
 
         settings = self._reference_settings()
         principled = get_backend(REFERENCE).principled_materials(self.scene, settings)
@@ -889,7 +880,6 @@ class StageJobs:
 
     def jobs(self) -> list[JobId]:
         """Every scoring job after the reference, in a fixed order."""
-        from gipipe.backends.registry import get_backend
 
         jobs = [JobId(self.name, NOISE_BACKEND, self.options.reference_preset, self.frame)]
         jobs += [JobId(self.name, REFERENCE, spp_label(n), self.frame, spp=n)
@@ -900,7 +890,6 @@ class StageJobs:
         for name in self.options.backends or default_backends():
             backend = get_backend(name)
             if not self.scene.effects.requested & backend.effects:
-                from gipipe.render import no_effects_message
 
                 if refuse:
                     raise StageError(self.path, no_effects_message(self.scene, name))
@@ -1172,8 +1161,6 @@ def run_score(stages, options: ScoreOptions, console=None, executor=None) -> Sco
     ``drive_rounds(paths, run_round, out)`` runs ``--until-resolved``'s rounds, None without."""
     from rich.console import Console
 
-    from gipipe.progress import batch_progress
-    from gipipe.shot import ShotFrame
 
     console = console or Console(stderr=True)
     # A shot is one unit (one graph: its reference, then its jobs) per frame (`gipipe.shot`);
@@ -1289,9 +1276,6 @@ def shot_rows(out: Path, name: str, frames: list, options: ScoreOptions) -> list
     ``worst``) and `gipipe.scoring.temporal.flicker_rows` for every (backend, preset) scored in every
     frame, from what the frames' jobs wrote under ``out`` (so a resumed or distributed run
     measures the same images). frames: (`gipipe.jobs.StageDone`, its rows) in time order."""
-    from gipipe.scene import load_stage
-    from gipipe.shot import shot_aggregates
-    from gipipe.scoring.temporal import frame_geometry, reproject
 
     rows = [row for _, frame_rows in frames for row in frame_rows]
     out_rows = shot_aggregates(rows)
@@ -1344,7 +1328,6 @@ def flicker_rows_of(labels, reprojections, geometry, tests: list[RenderResult],
                     references: list[RenderResult]) -> list[dict]:
     """`gipipe.scoring.temporal.flicker_rows` of rendered frames (images and the reference's variance
     layers from each `RenderResult`), over each frame's surfaces."""
-    from gipipe.scoring.temporal import flicker_rows
 
     return flicker_rows(labels, reprojections, [g.surfaces for g in geometry],
                         [{k: a.data for k, a in t.aovs.items()} for t in tests],
@@ -1549,7 +1532,6 @@ def round_verdict(rows: list[dict], spp: int, seconds: float, options: ScoreOpti
     pixel spent so far, on average), seconds (the reference time so far), pairs, open, stop
     (None: double the spp), allocation; an adaptive round adds what its estimate is made of
     (``adaptive``: `StageJobs.adaptive_round`)."""
-    from gipipe.backends.mitsuba.reference import MAX_SPP
 
     budget = _time_budget(options)
     open_pairs = sum(not pair_decided(r) for r in rows)

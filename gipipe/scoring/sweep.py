@@ -32,11 +32,11 @@ from pathlib import Path
 
 import numpy as np
 
+from gipipe.backends.registry import available_backends, get_backend
 from gipipe.io.atomic import atomic_path
 from gipipe.io.outputs import REFERENCE, safe_name
-from gipipe.io.pareto import FILE as PARETO_FILE
-from gipipe.io.pareto import parse_spp, pareto_points, write_pareto
-from gipipe.scoring.score import ScoreOptions, ScoreSummary, run_score
+from gipipe.io.pareto import FILE as PARETO_FILE, pareto_points, parse_spp, write_pareto
+from gipipe.scoring.score import ScoreOptions, ScoreSummary, default_backends, run_score
 
 log = logging.getLogger("gipipe")
 
@@ -198,8 +198,6 @@ def _ideal_reference_line(ax, reference_points: list[dict], metric: str,
 def run_sweep(stages, options: ScoreOptions, console=None, executor=None) -> SweepSummary:
     """Score every preset of every backend (and ``options.preset_files``) plus the reference
     ladder; write pareto.csv, plots."""
-    from gipipe.backends.registry import available_backends, get_backend
-    from gipipe.scoring.score import default_backends
 
     backends = options.backends or default_backends()
     # an unknown name is left to run_score, which refuses it before any render (or skips it)

@@ -62,9 +62,24 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from gipipe.errors import GipipeError
+from gipipe import __version__
+from gipipe.backends.registry import available_backends, get_backend
+from gipipe.configure import configure_stage
+from gipipe.errors import GipipeError, SettingsError
 from gipipe.io.aovs import FILE as AOVS_FILE
+from gipipe.io.atomic import write_text
 from gipipe.io.csv import cell as _cell
+from gipipe.io.outputs import output_dir
+from gipipe.io.regions import read_regions
+from gipipe.jobs import job_paths
+from gipipe.presets import load_preset_file, write_preset_file
+from gipipe.progress import batch_progress
+from gipipe.render import load_reference, no_effects_message, read_result
+from gipipe.scene import load_stage
+from gipipe.scoring.score import (REFERENCE, ScoreOptions, decide_rankings, expand_stages,
+                                  rank_pairs, run_score)
+from gipipe.scoring.temporal import SHOT_FRAME
+from gipipe.shot import ShotFrame, parse_frames, shot_units
 
 log = logging.getLogger("gipipe")
 
@@ -137,7 +152,6 @@ def search_space(backend: str) -> dict[str, Knob]:
     The declarations tune the quality knobs only: not the AO radius (the stage defines it),
     the seeds, the timed frames, or the switches that change what ``ao`` means (GTAO's
     multi-bounce)."""
-    from gipipe.backends.registry import get_backend
 
     settings_class = get_backend(backend).Settings
     tuned = [(name, d) for name, d in settings_class.declarations().items() if d.tune is not None]
@@ -156,7 +170,6 @@ def search_space(backend: str) -> dict[str, Knob]:
 
 def tunable_backends() -> list[str]:
     """The registered backends whose settings declare tuned fields (imports each backend)."""
-    from gipipe.backends.registry import available_backends, get_backend
 
     return [name for name in sorted(available_backends()) if any(
         d.tune is not None for d in get_backend(name).Settings.declarations().values())]
@@ -263,8 +276,6 @@ class TuneResult:
 def check_options(stages, options: TuneOptions):
     """Bad ``gipipe tune`` input as one line, before anything renders. Returns (backend,
     knobs, stage paths, check paths)."""
-    from gipipe.backends.registry import get_backend
-    from gipipe.scoring.score import expand_stages
 
     backend = get_backend(options.backend)
     if backend.monte_carlo or AOV not in backend.effects:
@@ -285,7 +296,6 @@ def check_options(stages, options: TuneOptions):
                                                   and options.max_flicker > 0):
         raise TuneError(f"--max-flicker {options.max_flicker:g}: must be an AO flicker > 0")
     if options.frames is not None:
-        from gipipe.shot import parse_frames
 
         parse_frames(options.frames)          # bad text: one line naming --frames
     if options.max_evals < 1:
@@ -306,7 +316,6 @@ def check_options(stages, options: TuneOptions):
         raise TuneError(f"{next(p for p in paths + checks if p.stem == twice)}: given twice (or "
                         f"two stages named {twice!r}); every stage needs its own name in --out")
     if options.max_flicker is not None:
-        from gipipe.shot import ShotFrame, shot_units
 
         units = [] if options.frames is None else shot_units(paths, options.frames)
         if sum(isinstance(u, ShotFrame) for u in units) < 2:
@@ -329,8 +338,6 @@ class _Scorer:
     time the frames' mean, and its flicker the ``shot`` row's AO flicker."""
 
     def __init__(self, backend, paths: list[Path], out: Path, options: TuneOptions):
-        from gipipe.scoring.score import REFERENCE
-        from gipipe.shot import shot_units
 
         self.backend, self.paths, self.out, self.options = backend, paths, out, options
         self.reference_backend = REFERENCE
@@ -354,9 +361,6 @@ class _Scorer:
         recorded)."""
         from rich.console import Console
 
-        from gipipe.jobs import job_paths
-        from gipipe.scoring.score import ScoreOptions, run_score
-        from gipipe.scoring.temporal import SHOT_FRAME
 
         if not trials:
             return 0
@@ -411,8 +415,6 @@ class _Scorer:
         return rendered
 
     def _render(self, stage: str, label: str, frame: str | None):
-        from gipipe.io.outputs import output_dir
-        from gipipe.render import read_result
 
         key = (stage, label, frame)
         if key not in self.renders:
@@ -423,9 +425,6 @@ class _Scorer:
     def _reference(self, stage: str, frame: str | None):
         """The mean reference this backend's rows were scored against: the materials=diffuse
         one where score rendered it for a Lambertian backend (`gipipe.scoring.score`, Materials)."""
-        from gipipe.io.outputs import output_dir
-        from gipipe.io.regions import read_regions
-        from gipipe.render import load_reference
 
         key = (stage, frame)
         if key not in self.references:
@@ -443,7 +442,6 @@ class _Scorer:
         by default): per stage (per frame of a shot, then their mean, as the errors are)
         `gipipe.scoring.score.rank_pairs`; delta = mean of the stages' deltas (challenger minus
         incumbent), se = sqrt(sum se_i^2) / n, as the trials' errors are combined."""
-        from gipipe.scoring.score import rank_pairs
 
         name = self.backend.name
         stages = list(stages or self.stages)
@@ -485,7 +483,6 @@ def decide(rows: list[dict]) -> list[dict]:
     challenger's ``outcome``: better or worse (decided, and by more than rankings.csv's practical
     tolerance), equivalent (``equivalent``: within that tolerance, 1 % of the larger MSE), or
     tie (not decided: within the reference's noise)."""
-    from gipipe.scoring.score import decide_rankings
 
     decide_rankings(rows)
     for row in rows:
@@ -514,7 +511,6 @@ class _Search:
     def trial(self, values: dict, phase: str) -> Trial | None:
         """The trial of ``values`` (an existing one, or a new one; None when the backend's
         Settings reject them or the evaluation budget is spent)."""
-        from gipipe.errors import SettingsError
 
         try:
             values = canonical(self.backend, values)
@@ -644,9 +640,6 @@ def run_tune(stages, options: TuneOptions, console=None) -> TuneResult:
     """Search, write the preset file, score it against the built-in presets (module doc)."""
     from rich.console import Console
 
-    from gipipe import __version__
-    from gipipe.presets import load_preset_file, write_preset_file
-    from gipipe.progress import batch_progress
 
     console = console or Console(stderr=True, width=160)
     backend, knobs, sources, check_sources = check_options(stages, options)
@@ -697,9 +690,6 @@ def ao_layers(paths: list[Path], out: Path, backend: str) -> list[Path]:
     (`gipipe.configure.configure_stage`; a stage that asks for no AO is refused), so that
     neither the reference nor the backend spends time on light transport the AO error does not
     see, and the time per frame is the AO's."""
-    from gipipe.configure import configure_stage
-    from gipipe.render import no_effects_message
-    from gipipe.scene import load_stage
 
     layers = []
     for path in paths:
@@ -768,7 +758,6 @@ def write_trials_csv(path: Path, trials: list[Trial], knobs: dict[str, Knob]) ->
     """tune.csv: one row per setting tried (columns `TRIAL_COLUMNS`, then one per tuned field,
     then ``mse_<stage>`` per stage; where stages are shots, then ``flicker`` (the mean over
     the shots) and ``flicker_<stage>`` per shot); floats as ``repr``."""
-    from gipipe.io.atomic import write_text
 
     stages = list(dict.fromkeys(s for t in trials for s in t.stage_errors))
     shots = list(dict.fromkeys(s for t in trials for s in t.stage_flicker))
@@ -799,7 +788,6 @@ LADDER_COLUMNS = ("stages", "stage_names", "preset", "error", "stderr", "time_ms
 
 def write_ladder_csv(path: Path, rows: list[dict]) -> Path:
     """ladder.csv: `LADDER_COLUMNS`, and ``flicker`` where a stage set holds shots."""
-    from gipipe.io.atomic import write_text
 
     columns = LADDER_COLUMNS + (("flicker",) if any(r["flicker"] is not None for r in rows)
                                 else ())

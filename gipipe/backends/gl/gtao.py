@@ -66,7 +66,16 @@ import numpy as np
 
 from gipipe.backends.base import (Backend, ContractProfile, RenderResult, Settings,
                                   ao_radius_setting, frames_setting, setting, warmup_setting)
+from gipipe.backends.gl import blur as filters
+from gipipe.backends.gl.blur import Targets
+from gipipe.backends.gl.context import (PassTimer, bind_textures, fullscreen_quad, get_context,
+                                        load_program, timed)
+from gipipe.backends.gl.gbuffer import render_gbuffer
+from gipipe.backends.gl.raster import gbuffer_pass
+from gipipe.backends.passes import Pass, PassGraph
 from gipipe.errors import GipipeError, SettingsError
+from gipipe.scene import load_stage
+from gipipe.scoring.temporal import frame_geometry, reproject
 from gipipe.shot import frame_index
 
 # ---- Defaults, each with why -----------------------------------------------------------------
@@ -376,7 +385,6 @@ def _depth_mip_chain(ctx, depth_normal, c: GTAOConstants):
     (w >> L, h >> L), at least 1 x 1."""
     import moderngl
 
-    from gipipe.backends.gl.context import bind_textures, fullscreen_quad, load_program
 
     program = load_program("fullscreen.vert.glsl", "gtao_depth_mip.frag.glsl")
     _set_uniform(program, "u_falloff_mul", c.depth_mip_falloff[0])
@@ -420,7 +428,6 @@ def _remember(key: tuple, value: tuple) -> None:
 
 def _history_geometry(scene, camera):
     """`gipipe.scoring.temporal.FrameGeometry` of ``scene`` through ``camera`` (default its own)."""
-    from gipipe.scoring.temporal import frame_geometry
 
     if camera is not None:
         scene = dataclasses.replace(scene, camera=camera)
@@ -462,13 +469,10 @@ class GTAOBackend(Backend):
         "low", {"frames": 1, "warmup": 0}, ao_drop=0.05)
 
     def check_available(self) -> None:
-        from gipipe.backends.gl.context import get_context
 
         get_context()
 
     def passes(self, scene, settings: GTAOSettings, plan):
-        from gipipe.backends.gl.raster import gbuffer_pass
-        from gipipe.backends.passes import Pass, PassGraph
 
         # ao: the prepare and main passes (one timing); each later pass refines the AO.
         chain = [gbuffer_pass(), Pass("ao", reads=("depth", "normal", "albedo"),
@@ -490,7 +494,6 @@ class GTAOBackend(Backend):
         Runs ``settings.warmup`` untimed frames then ``settings.frames`` timed ones (G-buffer,
         AO, denoise each); the AOV comes from the last frame (all frames are bit-identical).
         """
-        from gipipe.backends.gl.context import PassTimer, get_context
 
         ctx = get_context()
         timer = PassTimer(ctx)
@@ -515,9 +518,6 @@ class GTAOBackend(Backend):
                     log: list[str]) -> np.ndarray:
         """The mean of this frame's ``ao`` and the ``temporal_frames - 1`` previous time codes'
         AO, each reprojected into this frame (`GTAOSettings.temporal_frames`)."""
-        from gipipe.backends.gl.context import timed
-        from gipipe.scene import load_stage
-        from gipipe.scoring.temporal import reproject
 
         if scene.time is None:
             log.append("temporal_frames: the stage has no time code; no history averaged")
@@ -551,8 +551,6 @@ class GTAOBackend(Backend):
                metadata: dict):
         import moderngl
 
-        from gipipe.backends.gl.context import bind_textures, fullscreen_quad, load_program
-        from gipipe.backends.gl.gbuffer import render_gbuffer
 
         gbuffer = render_gbuffer(scene, camera, timer=timer)
         full_size = (gbuffer.width, gbuffer.height)
@@ -573,7 +571,6 @@ class GTAOBackend(Backend):
         main_framebuffer = framebuffers[-1] if bent is not None else framebuffers[1]
         for t in targets:
             t.filter = (moderngl.NEAREST, moderngl.NEAREST)
-        from gipipe.backends.gl.blur import Targets
 
         upsample_targets = Targets()
         try:
@@ -638,7 +635,6 @@ class GTAOBackend(Backend):
                     vao.release()
             result = targets[current]
             if settings.downsampling:
-                from gipipe.backends.gl import blur as filters
 
                 with timer("upsample"):   # (ao, depth, ...) is the blur's packed layout
                     result = filters.depth_aware_upsample(

@@ -43,10 +43,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gipipe.backends.base import (Backend, ContractProfile, RenderResult, Settings,
-                                  frames_setting, require_ray_tracing, setting, warmup_setting)
-from gipipe.backends.mitsuba.probes import PROBES_VERSION
+from gipipe.backends.base import (Backend, ContractProfile, RenderResult, Settings, frames_setting,
+                                  require_ray_tracing, setting, warmup_setting)
+from gipipe.backends.gl.context import (PassTimer, bind_textures, fullscreen_quad, get_context,
+                                        load_program)
+from gipipe.backends.gl.gbuffer import read_texture, render_gbuffer
+from gipipe.backends.gl.raster import direct_radiance, gbuffer_pass, lighting_passes, shade_direct
+from gipipe.backends.mitsuba.probes import PROBES_VERSION, bake_probes
 from gipipe.backends.passes import Pass, PassGraph
+from gipipe.backends.probeview import ProbeView
 
 VISIBILITY_MODES = ("none", "chebyshev")
 DIRECT_MODES = ("raster", "probes")
@@ -195,7 +200,6 @@ class ProbesBackend(Backend):
                    "moderngl over raster's direct light")
 
     def check_available(self) -> None:
-        from gipipe.backends.gl.context import get_context
 
         require_ray_tracing(self.name)
         get_context()
@@ -203,15 +207,12 @@ class ProbesBackend(Backend):
     def probe_view(self, scene, settings: ProbeSettings):
         """The baked grid as `gipipe preview --probes` draws it (`gipipe.backends.probeview`):
         positions, validity and the SH irradiance of direct plus indirect light."""
-        from gipipe.backends.mitsuba.probes import bake_probes
-        from gipipe.backends.probeview import ProbeView
 
         field = bake_probes(scene, settings)
         return ProbeView(field.grid.positions, field.valid,
                          field.irradiance_direct + field.irradiance_indirect)
 
     def passes(self, scene, settings: ProbeSettings, plan) -> PassGraph:
-        from gipipe.backends.gl.raster import gbuffer_pass, lighting_passes
 
         baked_direct = settings.direct == "probes"
         probe_writes = ("probe_indirect",) + (("probe_direct",) if baked_direct else ())
@@ -230,11 +231,6 @@ class ProbesBackend(Backend):
     def _render(self, scene, settings: ProbeSettings, plan, *, ao_radius: float) -> RenderResult:
         import moderngl
 
-        from gipipe.backends.gl.context import (PassTimer, bind_textures, fullscreen_quad,
-                                                get_context, load_program)
-        from gipipe.backends.gl.gbuffer import read_texture, render_gbuffer
-        from gipipe.backends.gl.raster import direct_radiance, shade_direct
-        from gipipe.backends.mitsuba.probes import bake_probes
 
         s = settings
         ctx = get_context()

@@ -51,12 +51,12 @@ import numpy as np
 
 from gipipe.backends.base import (AOV_UNITS, Backend, ContractProfile, RenderResult, Settings,
                                   frames_setting, setting, warmup_setting)
+from gipipe.backends.gl import shadow_cache
 from gipipe.backends.gl.context import (PassTimer, bind_textures, fullscreen_quad, get_context,
                                         is_software_renderer, load_program, renderer_name, timed)
-from gipipe.backends.gl import shadow_cache
-from gipipe.backends.gl.gbuffer import (GBUFFER_TARGETS, GBuffer, corner_positions,
-                                        cutout_samplers, read_texture, render_gbuffer,
-                                        rigid_camera, scene_geometry)
+from gipipe.backends.gl.gbuffer import (GBUFFER_TARGETS, GBuffer, corner_positions, cutout_samplers,
+                                        read_texture, render_gbuffer, rigid_camera, scene_geometry,
+                                        texture_values)
 from gipipe.backends.passes import Pass, PassGraph
 from gipipe.scene.lights import dome_ambient_sh, dome_radiance
 
@@ -851,7 +851,6 @@ def emitter_triangle_radiance(scene, light) -> np.ndarray:
     """
     from scipy.ndimage import map_coordinates
 
-    from gipipe.backends.gl.gbuffer import texture_values
 
     tri = scene.triangles()
     mask = tri.mesh == light.mesh_index

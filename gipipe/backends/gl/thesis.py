@@ -39,6 +39,7 @@ tests evaluate the formulas in numpy from that kernel and the G-buffer read back
 from __future__ import annotations
 
 from gipipe.backends.gl import blur as filters
+from gipipe.backends.gl.context import load_program, timed
 
 # The thesis' blur tests (its shader's constants): encoded-normal units and world units.
 BLUR_NORMAL_THRESHOLD = 0.1
@@ -68,7 +69,6 @@ def _linear(texture, on: bool = True) -> None:
 def thesis_blur(targets, source, gbuffer, settings):
     """The thesis' blur of ``source`` (full resolution): a horizontal then a vertical pass into
     targets of `blur_size`; ``blur`` = 0 returns ``source`` itself."""
-    from gipipe.backends.gl.context import load_program
 
     if settings.blur <= 0:
         return source
@@ -123,7 +123,6 @@ def thesis_passes(targets, gbuffer, lighting, settings, radius: float,
     occlusion alone, as gipipe's AO means).
     The composition always runs: it brings the blurred AO back to full resolution.
     """
-    from gipipe.backends.gl.context import load_program, timed
 
     ssdo = indirect_radius is not None
     fragment = "ssdo_thesis.frag.glsl" if ssdo else "ssao_thesis.frag.glsl"
@@ -161,7 +160,6 @@ def thesis_composite(targets, gbuffer, lighting, effect, settings, ssdo: bool) -
     """The thesis' composition (``thesis_composite.frag.glsl``): {beauty, direct, indirect, ao}
     textures at full resolution; ``settings.debug`` makes beauty the debug view. Without
     ``lighting`` (an AO-only plan) only "ao" holds a meaningful value."""
-    from gipipe.backends.gl.context import load_program
 
     program = load_program(filters.VERTEX_SHADER, "thesis_composite.frag.glsl",
                            {"THESIS_SSDO": ssdo})

@@ -59,8 +59,19 @@ import numpy as np
 
 from gipipe.backends.base import (Backend, ContractProfile, RenderResult, Settings,
                                   ao_radius_setting, require_ray_tracing, setting)
+from gipipe.backends.gl.context import PassTimer, bind_textures, get_context, load_program
+from gipipe.backends.gl.gbuffer import (cutout_samplers, read_texture, render_gbuffer, rigid_camera,
+                                        rigid_view_from_world, scene_geometry)
+from gipipe.backends.mitsuba import atlas as atlas_mod
+from gipipe.backends.mitsuba.atlas import LightmapAtlas
+from gipipe.backends.mitsuba.translate import build_mitsuba_scene
 from gipipe.errors import GipipeError
 from gipipe.io.aovs import variance_layer
+from gipipe.io.atomic import atomic_path
+from gipipe.io.exr import read_layers, write_layers
+from gipipe.io.outputs import safe_name
+from gipipe.jobs import job_key
+from gipipe.scene.lightshapes import SHAPED_LIGHT_TYPES
 
 BAKE_VERSION = 10             # bump when a change alters baked values (invalidates caches);
                               # 3: the camera-relative Mitsuba frame (translate.py);
@@ -185,7 +196,6 @@ class Lightmaps:
 
 def _hash(*parts) -> str:
     """The content key of a channel or the atlas (`gipipe.jobs.job_key`, with BAKE_VERSION)."""
-    from gipipe.jobs import job_key
 
     return job_key(bake=list(parts))[:32]
 
@@ -215,7 +225,6 @@ def _lights_key(scene) -> str:
 
 def _light_shapes_key(scene) -> str:
     """The geometry of the sphere / rect / disk lights: it occludes AO rays (not their power)."""
-    from gipipe.scene.lightshapes import SHAPED_LIGHT_TYPES
 
     parts: list = []
     for light in scene.lights:
@@ -283,13 +292,11 @@ _memory_cache: dict[str, object] = {}   # key -> Lightmap / atlas, for this proc
 
 
 def lightmap_folder(output_dir: str, stage: str, preset: str) -> Path:
-    from gipipe.io.outputs import safe_name
 
     return Path(output_dir) / safe_name(stage) / "bake" / safe_name(preset) / "lightmaps"
 
 
 def _write_channel(folder: Path, lm: Lightmap) -> None:
-    from gipipe.io.exr import write_layers
 
     layers = {lm.name: lm.values[::-1]}           # file row 0 = v = 1 (USD st convention)
     if lm.variance is not None:
@@ -301,7 +308,6 @@ def _write_channel(folder: Path, lm: Lightmap) -> None:
 
 
 def _read_channel(folder: Path, name: str, key: str) -> Lightmap | None:
-    from gipipe.io.exr import read_layers
 
     path = folder / f"{name}.exr"
     if not path.is_file():
@@ -320,7 +326,6 @@ def _read_channel(folder: Path, name: str, key: str) -> Lightmap | None:
 
 
 def _write_atlas(folder: Path, atlas, key: str, atlas_ms: float) -> None:
-    from gipipe.io.atomic import atomic_path
 
     with atomic_path(folder / "atlas.npz") as tmp:
         with open(tmp, "wb") as f:
@@ -335,7 +340,6 @@ def _write_atlas(folder: Path, atlas, key: str, atlas_ms: float) -> None:
 
 
 def _read_atlas(folder: Path, key: str):
-    from gipipe.backends.mitsuba.atlas import LightmapAtlas
 
     path = folder / "atlas.npz"
     if not path.is_file():
@@ -398,7 +402,6 @@ class _TexelBaker:
 
     def translated(self, with_emitters: bool):
         if with_emitters not in self._translated:
-            from gipipe.backends.mitsuba.translate import build_mitsuba_scene
 
             self._translated[with_emitters] = build_mitsuba_scene(
                 self.scene, with_emitters=with_emitters)
@@ -573,8 +576,8 @@ class _TexelBaker:
         import drjit as dr
         import mitsuba as mi
 
-        from gipipe.backends.mitsuba.rays import spawn_ray, spawn_ray_to
         from gipipe.backends.mitsuba.cutouts import ray_test_opaque
+        from gipipe.backends.mitsuba.rays import spawn_ray, spawn_ray_to
 
         u = mi.Point2f(rng.next_float32(), rng.next_float32())
         ds, weight = ts.mi_scene.sample_emitter_direction(it, u, False, active)
@@ -738,7 +741,6 @@ def bake_lightmaps(scene, settings: BakeSettings, channels,
     ao_radius: world units, as `Backend.render` resolved it; None = by the same rule
     (`Backend.ao_radius`), for a caller outside the template.
     """
-    from gipipe.backends.mitsuba import atlas as atlas_mod
 
     s = settings
     unknown = sorted(set(channels) - set(CHANNELS))
@@ -851,10 +853,6 @@ def render_view(scene, lightmaps: Lightmaps, frames: int = 1):
     """
     import moderngl
 
-    from gipipe.backends.gl.context import PassTimer, bind_textures, get_context, load_program
-    from gipipe.backends.gl.gbuffer import (cutout_samplers, read_texture, render_gbuffer,
-                                            rigid_camera,
-                                            rigid_view_from_world, scene_geometry)
 
     ctx = get_context()
     camera = scene.camera
@@ -966,7 +964,6 @@ class BakeBackend(Backend):
                                                "indirect_samples": 8, "frames": 1}, ao_drop=0.08)
 
     def check_available(self) -> None:
-        from gipipe.backends.gl.context import get_context
 
         require_ray_tracing(self.name, ("mitsuba", "xatlas"))
         get_context()

@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from gipipe.io.aovs import variance_layer
+from gipipe.io.atomic import write_json
+from gipipe.io.exr import read_layers, write_layers
 from gipipe.jobs import job_key
 
 DISABLED = ("off", "none", "false", "0")
@@ -66,7 +68,6 @@ def _paths(root: Path, key: str) -> tuple[Path, Path]:
 
 def load(root: Path, key: str) -> dict | None:
     """{"aovs": {name: (data, variance, unit)}, "metadata", "log", "timings_ms"} or None."""
-    from gipipe.io.exr import read_layers
 
     exr, meta = _paths(root, key)
     if not (exr.exists() and meta.exists()):
@@ -87,8 +88,6 @@ def load(root: Path, key: str) -> dict | None:
 
 def store(root: Path, key: str, result) -> Path:
     """Write a `RenderResult` under ``key``; returns the EXR path."""
-    from gipipe.io.atomic import write_json
-    from gipipe.io.exr import write_layers
 
     exr, meta = _paths(root, key)
     layers: dict[str, np.ndarray] = {}

@@ -59,7 +59,14 @@ from pathlib import Path
 
 import numpy as np
 
+from gipipe.backends.mitsuba.translate import build_mitsuba_scene, set_variant
 from gipipe.errors import GipipeError, SettingsError
+from gipipe.io.atomic import atomic_path
+from gipipe.io.outputs import safe_name
+from gipipe.jobs import job_key
+from gipipe.scene.lights import _SH_BAND_SCALE, _sh9
+from gipipe.scene.world import _world_bounds
+from gipipe.shot import dynamic_prims
 
 PROBES_VERSION = 1          # bump when a change alters baked values (invalidates caches)
 SH_COEFFICIENTS = 9
@@ -142,8 +149,6 @@ def static_scene(scene):
     """(the scene less its dynamic mesh instances, their prim paths): the geometry the probes
     bake (module doc). Mesh lights on a dynamic mesh leave with it; the bounds are the static
     geometry's (the whole scene's when nothing is static)."""
-    from gipipe.scene.world import _world_bounds
-    from gipipe.shot import dynamic_prims
 
     dynamic = dynamic_prims(scene.path) if scene.path and Path(scene.path).is_file() \
         else frozenset()
@@ -247,14 +252,12 @@ def texel_directions(resolution: int) -> np.ndarray:
 def sh_irradiance_basis(directions: np.ndarray) -> np.ndarray:
     """(..., 9): Y_k(d) times the clamped-cosine convolution A_l (R&H 2001): projecting radiance
     onto it (times the solid angle) gives the irradiance coefficients directly."""
-    from gipipe.scene.lights import _SH_BAND_SCALE, _sh9
 
     return _sh9(directions) * (math.pi * _SH_BAND_SCALE)
 
 
 def evaluate_sh(coefficients: np.ndarray, normals: np.ndarray) -> np.ndarray:
     """E(n) (..., 3) of irradiance coefficients (9, 3) at unit normals (..., 3)."""
-    from gipipe.scene.lights import _sh9
 
     return _sh9(np.asarray(normals, np.float64)) @ np.asarray(coefficients, np.float64)
 
@@ -360,7 +363,6 @@ def _fill_invalid(grid: ProbeGrid, valid: np.ndarray, fields: list[np.ndarray]) 
 def probe_key(static, settings, grid: ProbeGrid) -> str:
     """The content hash of a bake: the static scene's digest without its camera (a moving
     camera bakes once), the grid and every setting the bake reads."""
-    from gipipe.jobs import job_key
 
     digest = dataclasses.replace(static, camera=None).digest()
     return job_key(probes=[PROBES_VERSION, digest, list(grid.counts), grid.first, grid.cell,
@@ -378,13 +380,11 @@ def clear_memory_cache() -> None:
 
 
 def probe_folder(output_dir: str, stage: str, preset: str) -> Path:
-    from gipipe.io.outputs import safe_name
 
     return Path(output_dir) / safe_name(stage) / "probes" / safe_name(preset)
 
 
 def _write(folder: Path, f: ProbeField) -> None:
-    from gipipe.io.atomic import atomic_path
 
     folder.mkdir(parents=True, exist_ok=True)
     with atomic_path(folder / "probes.npz") as tmp:
@@ -428,7 +428,6 @@ def bake_probes(scene, settings) -> ProbeField:
         return dataclasses.replace(found, cached=True, dynamic=dynamic, log=[
             f"probes: {grid.count} from the cache ({key[:12]}), baked in {found.bake_ms:.0f} ms"])
 
-    from gipipe.backends.mitsuba.translate import build_mitsuba_scene, set_variant
 
     started = time.perf_counter()
     mi = set_variant()

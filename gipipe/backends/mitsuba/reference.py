@@ -42,9 +42,13 @@ import numpy as np
 
 from gipipe.backends.base import (Backend, ContractProfile, RenderResult, Settings,
                                   ao_radius_setting, setting)
+from gipipe.backends.mitsuba import cache
 from gipipe.backends.mitsuba.cache import REFERENCE_VERSION
-from gipipe.scene.effects import AO_DEFINITION, DEFAULT_AO_RADIUS_FRACTION, EFFECTS
+from gipipe.backends.mitsuba.translate import build_mitsuba_scene, is_principled, set_variant
 from gipipe.errors import BackendUnavailable
+from gipipe.io.atomic import atomic_path
+from gipipe.llvm import LLVMNotFound, require_libllvm
+from gipipe.scene.effects import AO_DEFINITION, DEFAULT_AO_RADIUS_FRACTION, EFFECTS, SHADED_EFFECTS
 
 MAX_SPP = 1 << 20           # per AOV: target_error never asks for more than this
 PIXEL_SAMPLINGS = ("box", "centre")   # ReferenceSettings.pixel_sampling
@@ -112,15 +116,12 @@ class ReferenceBackend(Backend):
         ``materials="diffuse"``, nor for a plan without an effect a BSDF shades: AO and emission
         read no material, so their images are the same either way): where the reference and a
         diffuse-only backend differ by material, not by light transport."""
-        from gipipe.backends.mitsuba.translate import is_principled
-        from gipipe.scene.effects import SHADED_EFFECTS
 
         if settings.materials == "diffuse" or not scene.effects.requested & SHADED_EFFECTS:
             return []
         return [m.path for m in scene.materials if is_principled(m)]
 
     def check_available(self, variant: str = "llvm_ad_rgb") -> None:
-        from gipipe.llvm import LLVMNotFound, require_libllvm
 
         if variant.startswith("llvm"):
             try:
@@ -154,7 +155,6 @@ class ReferenceBackend(Backend):
 
     def _render(self, scene, settings: ReferenceSettings, plan, *,
                 ao_radius: float) -> RenderResult:
-        from gipipe.backends.mitsuba import cache
 
         self.check_available(settings.variant)
         result = RenderResult(self.name, "", settings)
@@ -184,7 +184,6 @@ class ReferenceBackend(Backend):
 
 def load_integrators(variant: str):
     """The integrators module, bound to ``variant`` (re-imported if the variant changed)."""
-    from gipipe.backends.mitsuba.translate import set_variant
 
     set_variant(variant)
     module = sys.modules.get("gipipe.backends.mitsuba.integrators")
@@ -285,7 +284,6 @@ def _progress_reporter(settings):
 def render_reference(scene, settings: ReferenceSettings, plan, ao_radius: float) -> RenderResult:
     """Render the plan's AOVs (no cache): see the module doc. ``ao_radius``: world units
     (`gipipe.backends.base.Backend.ao_radius`)."""
-    from gipipe.backends.mitsuba.translate import build_mitsuba_scene
 
     integrators_mod = load_integrators(settings.variant)
     import mitsuba as mi
@@ -437,7 +435,6 @@ class PixelMoments:
 
     def save(self, path) -> None:
         """One ``.npz`` (float64 sums: merging batches read back loses nothing)."""
-        from gipipe.io.atomic import atomic_path
 
         arrays = {f"counts/{k}": v for k, v in self.counts.items()}
         for name, (s1, s2) in self.sums.items():
@@ -458,7 +455,6 @@ def render_pixel_samples(scene, settings: ReferenceSettings, plan, ao_radius: fl
                          counts: dict, first: dict) -> PixelMoments:
     """`ReferenceBackend.render_samples` (no cache): one translation, then each integrator the
     plan runs over its own per-pixel counts."""
-    from gipipe.backends.mitsuba.translate import build_mitsuba_scene
 
     integrators_mod = load_integrators(settings.variant)
     import mitsuba as mi

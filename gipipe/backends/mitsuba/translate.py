@@ -45,6 +45,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from gipipe.backends.mitsuba.normalmap import PLUGIN, register
+from gipipe.errors import SettingsError
+
 DEFAULT_VARIANT = "llvm_ad_rgb"
 # UsdPreviewSurface's default roughness; below it a material is visibly glossy and gets a
 # principled BSDF under materials="auto".
@@ -117,7 +120,6 @@ def build_mitsuba_scene(scene, *, with_emitters: bool = True, materials: str = "
     AOV contract, gipipe/backends/base.py).
     resolution: (w, h) to override the camera's pixel grid (the window is kept)."""
     if materials not in MATERIAL_MODELS:
-        from gipipe.errors import SettingsError
         raise SettingsError(f"reference: materials={materials!r}; "
                             f"valid: {', '.join(MATERIAL_MODELS)}")
     mi = set_variant(variant)
@@ -324,7 +326,6 @@ def _bsdf_dict(mat, double_sided: bool, materials: str, warnings: list[str]) -> 
         # the texture: store (value + 1) / 2 of the USD value (image * scale + bias). Its frame:
         # (dp/du made orthogonal to n, n x that, n). Around twosided, so a back face shades
         # with the mapped normal reversed.
-        from gipipe.backends.mitsuba.normalmap import PLUGIN, register
 
         register()
         encoded = _texture_dict(mat.normal_texture, signed=True)
