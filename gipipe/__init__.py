@@ -3,6 +3,8 @@
 Scenes are USD stages (`gipipe.scene.load_stage`), backends render named AOVs with the same
 meaning everywhere (`gipipe.backends`), and the scoring compares them with a path-traced reference.
 """
+from gipipe.backends.schema import register as _register_usd_schema
+from gipipe.io.dataframe import read_metrics_frame as _read_metrics_frame
 from gipipe.llvm import configure_drjit_llvm as _configure_drjit_llvm
 
 __version__ = "0.1.0"
@@ -11,20 +13,12 @@ __version__ = "0.1.0"
 _configure_drjit_llvm()
 
 
-def _register_usd_schema() -> None:
-    """Make gipipe's codeless API schema known to usd-core (`gipipe.backends.schema`) before this process
-    opens a stage: usd-core reads its schemas once, at the first stage it opens."""
-    from gipipe.backends.schema import register
-
-    register()
-
-
+# Before a stage is opened: usd-core reads its schemas once, at the first stage it opens
+# (`gipipe.backends.schema`).
 _register_usd_schema()
 
 
 def read_metrics(path):
     """The metrics of a ``gipipe score``/``sweep`` output folder (or a metrics CSV) as a typed
     pandas DataFrame (needs the ``pandas`` extra); see `gipipe.io.dataframe`."""
-    from gipipe.io.dataframe import read_metrics_frame
-
-    return read_metrics_frame(path)
+    return _read_metrics_frame(path)

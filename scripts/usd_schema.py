@@ -1,5 +1,5 @@
 """Write gipipe/backends/usd_schema/ (plugInfo.json, generatedSchema.usda): gipipe's codeless USD API
-schema, from every registered backend's setting declarations (`gipipe.backends.schema`).
+schema, from every registered backend's setting declarations (`gipipe.backends.schema_gen`).
 
     .venv/bin/python scripts/usd_schema.py [--check]
 
@@ -15,7 +15,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from gipipe.backends.schema import SCHEMA_DIR, generated_schema_text, plug_info_text, write_schema  # noqa: E402
+from gipipe.backends.schema import SCHEMA_DIR  # noqa: E402
+from gipipe.backends.schema_gen import generated_schema_text, plug_info_text, write_schema  # noqa: E402
 
 
 def main() -> int:

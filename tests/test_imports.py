@@ -7,6 +7,11 @@ runs. Imports under ``if TYPE_CHECKING:`` never run and are left out. Edges foll
 convention: ``from gipipe.scene import loader`` is an edge to ``gipipe.scene.loader`` (a
 submodule), ``from gipipe.scene import load_stage`` one to ``gipipe.scene`` (a name in it).
 
+An import inside a function is kept only where the module it imports loads, at import time, a
+dependency that must not load earlier: Mitsuba and Dr.Jit (a variant must be set first, and
+``import gipipe`` must never load them), moderngl (a GL context), Dask, Playwright, or the slow
+optional ones (pyvista, matplotlib, scipy, pandas). Everything else sits at the top of its module.
+
 Run as a script (``python tests/test_imports.py``) it prints the loops and how many
 package-internal imports sit inside functions.
 """
@@ -24,6 +29,12 @@ ROOT = Path(__file__).resolve().parents[1] / PACKAGE
 # (it may shrink as the loop is taken apart, never grow, and no other loop may appear). None
 # remains: a new loop is broken by moving the shared piece down, not by listing it here.
 KNOWN_LOOPS: list[frozenset[str]] = []
+
+# Third-party packages a module may load only when it runs: what justifies an import inside a
+# function (module doc).
+DEFERRED = frozenset({"mitsuba", "drjit", "moderngl", "dask", "distributed", "playwright",
+                      "pyvista", "matplotlib", "scipy", "pandas"})
+MAX_FUNCTION_LEVEL = 50
 
 
 @dataclass(frozen=True)
@@ -112,6 +123,45 @@ def imports() -> list[Import]:
     return found
 
 
+def deferred_at_import() -> dict[str, set[str]]:
+    """Module -> the `DEFERRED` packages that importing it loads: its own top-level imports,
+    those of the gipipe modules it imports at the top, and those of their parent packages
+    (importing ``a.b`` runs ``a/__init__``), transitively."""
+    modules = _modules()
+    direct: dict[str, set[str]] = {name: set() for name in modules}
+    for name, path in modules.items():
+        tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+        for node, in_function in _walk(tree, False):
+            if in_function:
+                continue
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if not node.level else [])
+            direct[name] |= {n.split(".")[0] for n in names} & DEFERRED
+    edges: dict[str, set[str]] = {name: set() for name in modules}
+    for edge in imports():
+        if not edge.in_function:
+            edges[edge.importer].add(edge.imported)
+    for name in modules:   # the parent packages that importing ``name`` runs first
+        parts = name.split(".")
+        edges[name] |= {".".join(parts[:i]) for i in range(1, len(parts))} & set(modules)
+        if name != "__init__":
+            edges[name].add("__init__")
+    loaded: dict[str, set[str]] = {}
+
+    def visit(name: str, seen: frozenset) -> set[str]:
+        if name in loaded:
+            return loaded[name]
+        found = set(direct[name])
+        for other in edges[name] - seen:
+            found |= visit(other, seen | {name})
+        loaded[name] = found
+        return found
+
+    for name in modules:
+        visit(name, frozenset())
+    return loaded
+
+
 def loops(edges: list[Import]) -> list[list[str]]:
     """The strongly connected components with more than one module (Tarjan), each sorted."""
     graph: dict[str, set[str]] = {}
@@ -169,7 +219,7 @@ def test_the_graph_sees_gipipe():
     layers import the ones below them."""
     edges = imports()
     pairs = {(e.importer, e.imported) for e in edges}
-    assert ("cli", "score") in pairs
+    assert ("cli", "scoring.score") in pairs
     assert ("scene", "scene.loader") in pairs
     assert any(e.in_function for e in edges) or len(edges) > 100
 
@@ -180,6 +230,27 @@ def test_no_new_import_loop():
     assert not new, ("import loops among gipipe's modules (break each by moving the shared "
                      "piece down into the lower module or a new one, not by hiding the "
                      "import in a function):\n" + "\n".join(describe(c, edges) for c in new))
+
+
+def test_imports_inside_functions_defer_a_heavy_dependency():
+    """Every package-internal import inside a function imports a module that loads one of the
+    `DEFERRED` packages; fewer than `MAX_FUNCTION_LEVEL` such imports remain."""
+    loaded = deferred_at_import()
+    inside = [e for e in imports() if e.in_function]
+    paths = _modules()
+    needless = [f"{paths[e.importer].relative_to(ROOT.parent)}:{e.line} imports {e.imported}"
+                for e in inside if not loaded[e.imported]]
+    assert not needless, ("imports inside functions of modules that load nothing heavy (move "
+                          "them to the top of the module):\n  " + "\n  ".join(needless))
+    assert len(inside) < MAX_FUNCTION_LEVEL, f"{len(inside)} package-internal imports in functions"
+
+
+def test_the_heavy_finder_sees_mitsuba():
+    """The finder on the package itself: the ray module loads Mitsuba, ``import gipipe`` loads
+    none of the deferred packages."""
+    loaded = deferred_at_import()
+    assert "mitsuba" in loaded["backends.mitsuba.rays"]
+    assert not loaded["__init__"]
 
 
 def test_loop_finder_finds_a_loop():

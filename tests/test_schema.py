@@ -1,4 +1,5 @@
-"""gipipe's codeless USD API schema (`gipipe.backends.schema`): the shipped files are what the setting
+"""gipipe's codeless USD API schema (`gipipe.backends.schema`, `.schema_gen`): the shipped files are
+what the setting
 declarations give, usd-core knows every attribute's type, fallback and doc, other USD processes
 find it through ``gipipe schema-path``, and ``configure`` applies it without changing what
 gipipe reads."""
@@ -15,8 +16,8 @@ import pytest
 
 from gipipe.backends.base import Declaration, camel_case
 from gipipe.backends.registry import available_backends, get_backend
-from gipipe.backends.schema import (API_NAME, SCHEMA_DIR, generated_schema_text, plug_info_text,
-                           schema_attributes)
+from gipipe.backends.schema import API_NAME, SCHEMA_DIR
+from gipipe.backends.schema_gen import generated_schema_text, plug_info_text, schema_attributes
 
 
 def test_shipped_files_are_what_the_declarations_give():

@@ -62,7 +62,7 @@ from gipipe.io.exr import read_layers, write_layers
 from gipipe.io.outputs import NOISE_BACKEND, REFERENCE, output_dir, safe_name
 from gipipe.io.regions import read_regions
 from gipipe.render import load_reference, read_result
-from gipipe.scoring import metrics, metrics as M
+from gipipe.scoring import metrics as M
 
 # One line, so that a CI log that ran the retired command says what to run instead.
 CSV_GATE_RETIRED = (
@@ -137,9 +137,9 @@ def gate_images(test_path, reference_path, method: str) -> list[tuple[str, "obje
     results = []
     for name in shared:
         if method == "blender":
-            result = metrics.blender_gate(test[name], ref[name])
+            result = M.blender_gate(test[name], ref[name])
         else:
-            result = metrics.mitsuba_gate(test[name], ref[name], test.get(variance_layer(name)),
+            result = M.mitsuba_gate(test[name], ref[name], test.get(variance_layer(name)),
                                           ref.get(variance_layer(name)))
         results.append((name, result))
     return results
