@@ -219,7 +219,7 @@ def test_the_graph_sees_gipipe():
     layers import the ones below them."""
     edges = imports()
     pairs = {(e.importer, e.imported) for e in edges}
-    assert ("cli", "scoring.score") in pairs
+    assert ("cli.app", "scoring.score") in pairs
     assert ("scene", "scene.loader") in pairs
     assert any(e.in_function for e in edges) or len(edges) > 100
 
