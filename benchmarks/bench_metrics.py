@@ -2,8 +2,8 @@
 
 Renders the Cornell box at 1280x720 with every available real-time backend, ``--repeat`` times
 each (the frame time is the median of the backend's own per-pass timers), then times the exact
-calls `gipipe.scoring.score.score_aovs` makes for one AOV: the FLIP map, the SSIM map, the all-pixel rows
-and the ``edges`` rows (both reusing those maps), and the error maps written beside the render.
+calls `gipipe.scoring.score.score_aovs` makes for one AOV: the FLIP map, the SSIM map, the all-pixel
+rows and the ``edges`` rows (both reusing those maps), and the error maps written beside the render.
 
 The reference role is played by the cheapest backend's own AOV, the test by a copy of it
 perturbed by 1 % (+0.001): the metric cost does not depend on the size of the error, but HDR-FLIP's

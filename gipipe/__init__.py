@@ -12,8 +12,8 @@ _configure_drjit_llvm()
 
 
 def _register_usd_schema() -> None:
-    """Make gipipe's codeless API schema known to usd-core (`gipipe.backends.schema`) before this process
-    opens a stage: usd-core reads its schemas once, at the first stage it opens."""
+    """Make gipipe's codeless API schema known to usd-core (`gipipe.backends.schema`) before this
+    process opens a stage: usd-core reads its schemas once, at the first stage it opens."""
     from gipipe.backends.schema import register
 
     register()

@@ -1,7 +1,7 @@
 """Batches over a Dask cluster: ``gipipe score/sweep --scheduler ADDRESS``.
 
-The same job graph as a local run (`gipipe.scoring.score.StageJobs`), run by `gipipe.jobs.run_dask` on
-the workers of a running ``dask scheduler`` instead of this process: the same jobs, keys,
+The same job graph as a local run (`gipipe.scoring.score.StageJobs`), run by `gipipe.jobs.run_dask`
+on the workers of a running ``dask scheduler`` instead of this process: the same jobs, keys,
 records, locks and output contract. This module holds what is particular to a cluster: the
 connection, the checks a worker makes before it opens a stage, and a worker's long-lived state.
 Without ``--scheduler`` nothing here is imported and no Dask process exists (the embedded
@@ -19,8 +19,8 @@ The task graph, per stage::
 The reference task also computes the stage's regions (edge band and surfaces, from one render of
 geometry AOVs), which every job reuses.
 The client never loads a stage or touches an image: it receives job records (metric rows), and
-`gipipe.scoring.score.run_score` builds ``metrics.csv`` from them as it does for a local run, so the two
-CSVs hold the same rows and values (timings aside).
+`gipipe.scoring.score.run_score` builds ``metrics.csv`` from them as it does for a local run, so the
+two CSVs hold the same rows and values (timings aside).
 
 Assumptions a cluster must meet (docs/cluster.md):
 
@@ -83,7 +83,8 @@ class WorkerStages:
 
     options: ScoreOptions
     # --until-resolved: the reference's spp this round; None: the stage's resume point
-    # (`gipipe.scoring.score.resume_point`, the same on every worker until the client records a round)
+    # (`gipipe.scoring.score.resume_point`, the same on every worker until the client records a
+    # round)
     spp: int | None = None
 
     def __call__(self, path, worker: str) -> StageJobs:

@@ -4,8 +4,8 @@ this process (`run_local`) or on a Dask cluster (`run_dask`).
 
 The graph, per stage: a root job (the score's reference, which every other job of the stage
 reads), then the jobs the root lists (`StageGraph.jobs`), independent of each other. A
-`StageGraph` does the work of its jobs (`gipipe.scoring.score.StageJobs`); this module decides when and
-where they run, records them and turns a failure into one line.
+`StageGraph` does the work of its jobs (`gipipe.scoring.score.StageJobs`); this module decides when
+and where they run, records them and turns a failure into one line.
 
 A job is a `JobId`, one field per dimension (stage, backend, preset, and a shot's frame). Its
 record and its lock:

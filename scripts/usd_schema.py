@@ -1,5 +1,5 @@
-"""Write gipipe/backends/usd_schema/ (plugInfo.json, generatedSchema.usda): gipipe's codeless USD API
-schema, from every registered backend's setting declarations (`gipipe.backends.schema`).
+"""Write gipipe/backends/usd_schema/ (plugInfo.json, generatedSchema.usda): gipipe's codeless USD
+API schema, from every registered backend's setting declarations (`gipipe.backends.schema`).
 
     .venv/bin/python scripts/usd_schema.py [--check]
 

@@ -470,7 +470,8 @@ def test_view_of_cornell_box_is_finite_and_reads_no_hole():
         assert np.all(np.isfinite(aov.data)), aov.name
     assert result.metadata["unfilled_lookups"] == 0
     assert result.metadata["bake_ms"] > 0 and "lightmap_shading" in result.timings_ms
-    # The one-off bake is the "bake" pass (gipipe.scoring.score splits it off); the rest is per frame.
+    # The one-off bake is the "bake" pass (gipipe.scoring.score splits it off); the rest is per
+    # frame.
     assert result.timings_ms["bake"] == pytest.approx(result.metadata["bake_ms"])
     assert result.time_ms - result.timings_ms["bake"] == pytest.approx(
         result.metadata["frame_ms"], abs=1e-3)

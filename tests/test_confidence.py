@@ -1,7 +1,7 @@
 """Calibration of the confidence `gipipe score` puts on its numbers.
 
-The standard errors of `gipipe.scoring.metrics.mse_debiased` and `mse_delta` are only worth printing when
-they are the real spread of the estimate. Tested here with the real path tracer on tiny frames:
+The standard errors of `gipipe.scoring.metrics.mse_debiased` and `mse_delta` are only worth printing
+when they are the real spread of the estimate. Tested here with the real path tracer on tiny frames:
 over independent seed pairs of a low-spp reference (the mean of two renders, as `score` uses),
 the z-score of each measurement against the same quantity from a high-spp reference has a
 standard deviation within 0.8-1.2, for AO and for RGB beauty (pooled over the pairs; each pair
@@ -9,10 +9,11 @@ within the sampling interval of its own spread), and the debiased MSE's mean ove
 the seeds matches the high-spp value within 2 standard errors (the raw MSE does not: its bias is
 the reference's variance).
 
-The same holds with the adaptive allocation of ``--until-resolved`` (`gipipe.scoring.score.allocate_batch`):
-each seed pair's low-spp reference is the pilot; a batch of the same total samples is spread
-over pixels by the Neyman weights of every pair (all held open) and the debiased MSEs, traced
-with fresh sample streams, and its z against the high-spp value has unit spread too.
+The same holds with the adaptive allocation of ``--until-resolved``
+(`gipipe.scoring.score.allocate_batch`): each seed pair's low-spp reference is the pilot; a batch of
+the same total samples is spread over pixels by the Neyman weights of every pair (all held open) and
+the debiased MSEs, traced with fresh sample streams, and its z against the high-spp value has unit
+spread too.
 
 ``GIPIPE_CALIBRATION_SEEDS`` (default 24) sets the number of seed pairs; 100 gave the figures in
 docs/scoring.md.

@@ -1,5 +1,5 @@
-"""The score-folder gate (`gipipe.scoring.gate.gate_folder`): it passes when only the Monte Carlo seeds
-change and fails on each planted change to an approximation or to the reference.
+"""The score-folder gate (`gipipe.scoring.gate.gate_folder`): it passes when only the Monte Carlo
+seeds change and fails on each planted change to an approximation or to the reference.
 
 Real renders at 32x32 with a 256-spp reference (what `make gate` runs). The AO-only wall-foot
 stage carries the approximation changes (its bake takes seconds); the Cornell box, scored with

@@ -60,7 +60,8 @@ def _build_helpers():
 
 def look_at(eye, target, up, *, fov_deg=50.0, resolution=(64, 64), near=0.01, far=1000.0,
             orthographic_height=None) -> Camera:
-    """A camera at ``eye`` looking at ``target`` (gipipe.scene.camera conventions, square pixels)."""
+    """A camera at ``eye`` looking at ``target`` (gipipe.scene.camera conventions, square
+    pixels)."""
     eye, target, up = (np.asarray(v, np.float64) for v in (eye, target, up))
     back = eye - target
     back /= np.linalg.norm(back)

@@ -142,12 +142,12 @@ def _imports(relative: str) -> set[str]:
 
 
 @pytest.mark.parametrize("module, forbidden", [
-    ("gipipe/scoring/score.py", "gipipe.backends.gl"),         # geometry AOVs come through the registry
+    ("gipipe/scoring/score.py", "gipipe.backends.gl"),  # geometry AOVs come through the registry
     ("gipipe/distributed.py", "gipipe.backends.gl.gbuffer"),
-    ("gipipe/io/outputs.py", "gipipe.backends"),       # I/O knows files, not backends
+    ("gipipe/io/outputs.py", "gipipe.backends"),        # I/O knows files, not backends
     ("gipipe/scoring/report.py", "gipipe.scoring.score"),
     ("gipipe/render.py", "gipipe.backends.gl"),
-    ("gipipe/jobs.py", "gipipe.backends.mitsuba"),     # backends declare their code versions
+    ("gipipe/jobs.py", "gipipe.backends.mitsuba"),      # backends declare their code versions
 ])
 def test_layers_reach_backends_only_through_the_registry(module, forbidden):
     bad = sorted(m for m in _imports(module) if m == forbidden or m.startswith(forbidden + "."))

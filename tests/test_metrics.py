@@ -1,5 +1,5 @@
-"""Analytic tests of gipipe.scoring.metrics: known inputs with known answers, then the two image gates
-on constructed deterministic and (seeded) Monte Carlo images."""
+"""Analytic tests of gipipe.scoring.metrics: known inputs with known answers, then the two image
+gates on constructed deterministic and (seeded) Monte Carlo images."""
 from __future__ import annotations
 
 import math

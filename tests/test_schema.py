@@ -1,6 +1,6 @@
-"""gipipe's codeless USD API schema (`gipipe.backends.schema`): the shipped files are what the setting
-declarations give, usd-core knows every attribute's type, fallback and doc, other USD processes
-find it through ``gipipe schema-path``, and ``configure`` applies it without changing what
+"""gipipe's codeless USD API schema (`gipipe.backends.schema`): the shipped files are what the
+setting declarations give, usd-core knows every attribute's type, fallback and doc, other USD
+processes find it through ``gipipe schema-path``, and ``configure`` applies it without changing what
 gipipe reads."""
 from __future__ import annotations
 

@@ -37,9 +37,9 @@ Background. Where the camera ray hits nothing: ao = 1 (nothing occludes), direct
     DomeLight; along the ray, `gipipe.scene.lights.dome_background`, for a textured dome).
 Light shapes. A sphere, rect or disk light is a real emitter in the scene: the camera sees it
     with its radiance in ``emission`` (rect and disk from their front only, the side they emit
-    to, `gipipe.scene.lights`; seen from behind they are black), it is black as a receiver (albedo 0:
-    direct = indirect = 0 on it), and it occludes like any geometry: shadows of the other lights
-    and AO rays (not its own light). Its AO is that of any surface. Mitsuba's sphere /
+    to, `gipipe.scene.lights`; seen from behind they are black), it is black as a receiver
+    (albedo 0: direct = indirect = 0 on it), and it occludes like any geometry: shadows of the other
+    lights and AO rays (not its own light). Its AO is that of any surface. Mitsuba's sphere /
     rectangle / disk shapes give this in the reference and the bake; the GL G-buffer draws
     `gipipe.scene.lightshapes` triangles. Point and distant lights have no shape.
 Back faces. A face seen from behind is shaded about its normal turned towards the viewer. On a

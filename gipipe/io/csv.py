@@ -8,10 +8,11 @@ backend, preset            who produced the image (``reference-noise``: the refe
 aov                        ``ao``, ``direct``, ``indirect``, ``emission``, ``beauty``
 region                     ``all`` pixels, ``surfaces`` (no background, emitter or light shape),
                            ``edges`` (a band around depth discontinuities), or ``dark`` (the
-                           ``leak`` rows: surfaces the reference sees dark, `gipipe.scoring.metrics`)
-metric, value              see `gipipe.scoring.metrics` (value is a float; never NaN/Inf in a score);
-                           ``mse_debiased``, ``mse_stderr``: MSE minus the reference's noise,
-                           and its standard error
+                           ``leak`` rows: surfaces the reference sees dark,
+                           `gipipe.scoring.metrics`)
+metric, value              see `gipipe.scoring.metrics` (value is a float; never NaN/Inf in a
+                           score); ``mse_debiased``, ``mse_stderr``: MSE minus the reference's
+                           noise, and its standard error
 time_ms                    the backend's per-frame render time, ms (without any bake)
 bake_ms                    one-off precomputation time, ms (0 when there is none)
 width, height              pixels

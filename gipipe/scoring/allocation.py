@@ -4,9 +4,9 @@ ranking still asks (``gipipe score --until-resolved``, docs/scoring.md).
 The standard error of a pair's delta (`gipipe.scoring.metrics.mse_delta`) is
 Var(delta) = 4 sum_p (sum_c |a_pc - b_pc| s_pc)^2 / (n_p N^2), with s_pc the per-sample spread
 of the reference at pixel p, channel c, n_p its samples and N the pixel channels of the region;
-a debiased MSE's (`gipipe.scoring.metrics.mse_debiased`) has the same form with |x - r| (its quadratic
-term is left out: it is small wherever the MSE is worth resolving). So each question k has a
-per-pixel weight U_kp and Var_k = sum_p U_kp / n_p. For one question and a budget of B samples
+a debiased MSE's (`gipipe.scoring.metrics.mse_debiased`) has the same form with |x - r| (its
+quadratic term is left out: it is small wherever the MSE is worth resolving). So each question k has
+a per-pixel weight U_kp and Var_k = sum_p U_kp / n_p. For one question and a budget of B samples
 the variance is smallest with n_p proportional to sqrt(U_kp) (Neyman allocation). For several,
 minimising sum_k lambda_k Var_k gives n_p proportional to sqrt(sum_k lambda_k U_kp); here
 lambda_k = 1 / T_k, T_k the variance at which question k is decided (`decided_variance`), so the

@@ -20,7 +20,8 @@ from pathlib import Path
 
 from gipipe.io.atomic import write_text
 
-# A finding's key is (stage, backend, preset, aov, region, metric), as `gipipe.scoring.gate.Finding`.
+# A finding's key is (stage, backend, preset, aov, region, metric), as
+# `gipipe.scoring.gate.Finding`.
 FIELDS = ("stage", "backend", "preset", "aov", "region", "metric")
 
 

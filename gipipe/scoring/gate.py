@@ -5,8 +5,8 @@
 with its variance, and a run fails where
 
 - an approximation's paired difference delta = MSE(new, r) - MSE(old, r) against the *run's*
-  mean reference r (`gipipe.scoring.metrics.mse_delta`: the reference's noise in the two MSEs cancels
-  but for 2 mean((new - old) e)) has |z| above the Sidak threshold over every gated test at
+  mean reference r (`gipipe.scoring.metrics.mse_delta`: the reference's noise in the two MSEs
+  cancels but for 2 mean((new - old) e)) has |z| above the Sidak threshold over every gated test at
   family-wise level `IMAGE_GATE_ALPHA` **and** |delta| exceeds the practical tolerance
   ``abs + rel * MSE(old, r)`` (``[images]`` in the rules file). Better counts as a change too:
   a significant improvement also fails (status ``improvement``), so the baseline is refreshed
@@ -121,8 +121,9 @@ class GateReport:
 # --------------------------------------------------------------------------------------------
 
 def gate_images(test_path, reference_path, method: str) -> list[tuple[str, "object"]]:
-    """Apply `gipipe.scoring.metrics.blender_gate` or `mitsuba_gate` to every layer the two EXRs share
-    (``<layer>_var`` layers are the variances the Mitsuba test uses). Returns (layer, result)."""
+    """Apply `gipipe.scoring.metrics.blender_gate` or `mitsuba_gate` to every layer the two EXRs
+    share (``<layer>_var`` layers are the variances the Mitsuba test uses). Returns
+    (layer, result)."""
 
     if method not in ("blender", "mitsuba"):
         raise GipipeError(f"--image-test {method!r}: expected blender or mitsuba")
@@ -236,8 +237,8 @@ REFERENCE_REPEAT_REL = 1e-4
 # eight: 48-56 %), so the limit sits between, about 5x over the widest spread measured.
 REFERENCE_REPEAT_FRACTION = 0.05
 # A reference fails when more than this fraction of its pixels are outliers (Welch's test at
-# the Sidak level, `gipipe.scoring.metrics.compare_estimates`): pixels whose primary ray passes through
-# a crease of the geometry may hit either wall on a CPU of another vector width.
+# the Sidak level, `gipipe.scoring.metrics.compare_estimates`): pixels whose primary ray passes
+# through a crease of the geometry may hit either wall on a CPU of another vector width.
 REFERENCE_OUTLIER_FRACTION = 0.02
 
 

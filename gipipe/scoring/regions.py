@@ -1,8 +1,8 @@
 """The pixel regions a score measures besides ``all``, from the exact geometry of a stage's
 camera: ``surfaces`` (pixels that see geometry which emits nothing) and the view depth the
 ``edges`` band is drawn around (`gipipe.scoring.metrics.edge_band`, `EDGE_BAND_PX` wide). Below
-`gipipe.scoring.score` and `gipipe.scoring.temporal`, which both measure over them; the masks a score keeps
-are written by `gipipe.io.regions`.
+`gipipe.scoring.score` and `gipipe.scoring.temporal`, which both measure over them; the masks a
+score keeps are written by `gipipe.io.regions`.
 """
 from __future__ import annotations
 

@@ -2,8 +2,8 @@
 
 For each stage: load it, render the reference once (or take it from the reference cache), render
 an independent reference (another seed) to measure the reference's own noise floor, render each
-backend, and for every AOV both produced compute `gipipe.scoring.metrics` on all pixels and on a band of
-``edge_band_px`` pixels around depth discontinuities. Outputs, all under ``--out DIR``:
+backend, and for every AOV both produced compute `gipipe.scoring.metrics` on all pixels and on a
+band of ``edge_band_px`` pixels around depth discontinuities. Outputs, all under ``--out DIR``:
 
     DIR/<stage>/<backend>/<preset>/aovs.exr, timings.json, <aov>.png   the output contract
     DIR/<stage>/<backend>/<preset>/errors_<aov>.exr   layers error_abs.*, error_rel.*, flip.Y
@@ -29,9 +29,9 @@ at once and no file is half-written. Every path part is `gipipe.io.outputs.safe_
 The reference is two independent renders (seeds s and s + `NOISE_SEED_OFFSET`); every backend
 is scored against their mean (half the variance of either), with the peaks and HDR-FLIP
 exposures taken from that mean over the ``surfaces`` region. Each AOV gets ``mse_debiased`` and
-``mse_stderr`` rows (`gipipe.scoring.metrics.mse_debiased`); an MSE row is ``resolved`` when its standard
-error is under `RESOLVED_REL_STDERR` of the debiased value (RMSE, PSNR and the debiased rows
-inherit it); relMSE, SMAPE, SSIM and FLIP rows carry a ``noise_band`` (the same metric against
+``mse_stderr`` rows (`gipipe.scoring.metrics.mse_debiased`); an MSE row is ``resolved`` when its
+standard error is under `RESOLVED_REL_STDERR` of the debiased value (RMSE, PSNR and the debiased
+rows inherit it); relMSE, SMAPE, SSIM and FLIP rows carry a ``noise_band`` (the same metric against
 each reference alone) and are resolved when it is under that fraction of the error. The
 ``reference-noise`` rows score the second render against the first. On a stage with a dark room
 the indirect AOV also gets ``leak`` rows (region ``dark``, `leak_rows`: the light a backend puts
@@ -107,8 +107,8 @@ UNTIL_TIME_BUDGET_S = 600.0     # --until-resolved: default reference time per s
 # --until-resolved adds samples with new seeds; round k of a chain uses seed + k * this offset.
 BATCH_SEED_OFFSET = 2_000_003
 # --until-resolved: where a round's samples go. "adaptive": after the whole-frame pilot, each
-# batch's samples over pixels by the Neyman weights of the open questions (`gipipe.scoring.allocation`);
-# "whole-frame": every pixel the same spp.
+# batch's samples over pixels by the Neyman weights of the open questions
+# (`gipipe.scoring.allocation`); "whole-frame": every pixel the same spp.
 ALLOCATIONS = ("adaptive", "whole-frame")
 # The GL backends sample each pixel at its centre; a reference that box-filters the pixel
 # differs from them at every edge by its coverage fraction, which is filter mismatch, not GI
@@ -118,7 +118,8 @@ SCORE_PIXEL_SAMPLING = "centre"
 RANKING_REGIONS = ("surfaces",)   # the regions rankings.csv ranks (GI, not antialiasing)
 PSNR_CAP_DB = 100.0             # identical images: a finite stand-in for +inf (gates reject inf)
 STAGE_SUFFIXES = (".usda", ".usdc", ".usd", ".usdz")
-LEAK_AOV = "indirect"           # the AOV the leak rows measure (gipipe.scoring.metrics.leak_metrics)
+LEAK_AOV = "indirect"           # the AOV the leak rows measure
+                                # (gipipe.scoring.metrics.leak_metrics)
 # Part of every score job's key: a change to the dark region's rule rescores every job.
 LEAK_RULE = (M.LEAK_DARK_FRACTION, M.LEAK_MIN_PIXELS, M.LEAK_MIN_SHARE, M.DARK_NEIGHBOURHOOD_PX)
 
@@ -201,8 +202,8 @@ def received_light(reference: RenderResult) -> np.ndarray:
 def leak_rows(test: np.ndarray, reference: RenderResult, surfaces) -> list[dict]:
     """The ``leak`` and ``leak_rel`` rows (region `metrics.DARK_REGION`) of an indirect image
     against the (mean) reference, none when the stage has no dark region
-    (`gipipe.scoring.metrics.dark_region`, of `received_light`). With the reference's ``halves``, each
-    row's ``noise_band`` is the same metric with the dark region taken from each half alone,
+    (`gipipe.scoring.metrics.dark_region`, of `received_light`). With the reference's ``halves``,
+    each row's ``noise_band`` is the same metric with the dark region taken from each half alone,
     differenced: how much the reference's noise moves the region's edge."""
     values = M.leak_metrics(test, received_light(reference), surfaces)
     halves = reference.halves
@@ -1273,8 +1274,8 @@ def previous_rows(out: Path) -> tuple[list[dict], list[dict]]:
 
 def shot_rows(out: Path, name: str, frames: list, options: ScoreOptions) -> list[dict]:
     """The rows a shot adds to its frames' rows: `gipipe.shot.shot_aggregates` (``mean`` and
-    ``worst``) and `gipipe.scoring.temporal.flicker_rows` for every (backend, preset) scored in every
-    frame, from what the frames' jobs wrote under ``out`` (so a resumed or distributed run
+    ``worst``) and `gipipe.scoring.temporal.flicker_rows` for every (backend, preset) scored in
+    every frame, from what the frames' jobs wrote under ``out`` (so a resumed or distributed run
     measures the same images). frames: (`gipipe.jobs.StageDone`, its rows) in time order."""
 
     rows = [row for _, frame_rows in frames for row in frame_rows]
@@ -1326,8 +1327,8 @@ def shot_rows(out: Path, name: str, frames: list, options: ScoreOptions) -> list
 
 def flicker_rows_of(labels, reprojections, geometry, tests: list[RenderResult],
                     references: list[RenderResult]) -> list[dict]:
-    """`gipipe.scoring.temporal.flicker_rows` of rendered frames (images and the reference's variance
-    layers from each `RenderResult`), over each frame's surfaces."""
+    """`gipipe.scoring.temporal.flicker_rows` of rendered frames (images and the reference's
+    variance layers from each `RenderResult`), over each frame's surfaces."""
 
     return flicker_rows(labels, reprojections, [g.surfaces for g in geometry],
                         [{k: a.data for k, a in t.aovs.items()} for t in tests],
@@ -1392,11 +1393,11 @@ def until_resolved(stage: StageJobs, run_jobs, console=None) -> tuple[list[dict]
 
 def allocate_batch(renders: dict, reference: RenderResult, spread: dict, regions: dict,
                    rows: list[dict], groups: dict[str, str], budget: int) -> tuple[dict, dict]:
-    """The samples per pixel of one adaptive ``--until-resolved`` batch (`gipipe.scoring.allocation`),
-    per integrator (``groups``: AOV -> the integrator that renders it, e.g. ``ao``, ``path``:
-    `ReferenceBackend.integrator_of`): ``budget`` samples each, over pixels by the Neyman
-    weights of its questions, where some question of it is open; the floor alone where none
-    is. Questions: every ranked pair of ``rows`` (decided rankings against the mean
+    """The samples per pixel of one adaptive ``--until-resolved`` batch
+    (`gipipe.scoring.allocation`), per integrator (``groups``: AOV -> the integrator that renders
+    it, e.g. ``ao``, ``path``: `ReferenceBackend.integrator_of`): ``budget`` samples each, over
+    pixels by the Neyman weights of its questions, where some question of it is open; the floor
+    alone where none is. Questions: every ranked pair of ``rows`` (decided rankings against the mean
     ``reference``; a decided pair keeps a weight, at most 1 / its variance, so its pixels are
     not starved), and every debiased MSE over the ranked regions whose standard error is over
     `RESOLVED_REL_STDERR` of it. ``spread``: AOV -> the per-sample spread of the reference

@@ -5,8 +5,8 @@ occluder, AO that pops as the camera moves. This module measures it against the 
 camera that reveals new surfaces or a light that moves is not counted as flicker.
 
 Reprojection (`reproject`). Every surface pixel p of frame t+1 is lifted to the world with its
-exact view depth (the geometry AOVs', `gipipe.scoring.regions.geometry_regions`) and frame t+1's camera,
-projected into frame t's camera, and frame t's image is read there bilinearly (4 taps with
+exact view depth (the geometry AOVs', `gipipe.scoring.regions.geometry_regions`) and frame t+1's
+camera, projected into frame t's camera, and frame t's image is read there bilinearly (4 taps with
 weights w_k, sum 1). A pixel is dropped (disoccluded) when it falls outside frame t, when a tap is
 not a surface pixel of frame t (background, emitter), or when a tap's depth in frame t disagrees
 with the point's depth seen from camera t by more than `DISOCCLUSION_DEPTH_REL` of it plus the
@@ -94,9 +94,9 @@ class Reprojection:
 
 
 def frame_geometry(scene) -> FrameGeometry | None:
-    """The exact depth and surfaces of ``scene``'s camera (`gipipe.scoring.regions.geometry_regions`: the
-    geometry AOVs of the registry's geometry backend), or None where none can run (then no
-    flicker is measured)."""
+    """The exact depth and surfaces of ``scene``'s camera
+    (`gipipe.scoring.regions.geometry_regions`: the geometry AOVs of the registry's geometry
+    backend), or None where none can run (then no flicker is measured)."""
     found = geometry_regions(scene)
     if found is None:
         return None

@@ -3,8 +3,8 @@ reference over a set of stages, under a time budget per frame (docs/tuning.md).
 
 The error of a setting is the mean over the stages of its AO ``mse_debiased`` on the
 ``surfaces`` region, with its standard error (sqrt(sum se_i^2) / n), exactly as ``gipipe score``
-writes them to metrics.csv: every trial is a `gipipe.scoring.score.run_score` job, so the reference is
-path traced once per stage (the reference cache, and the job records under ``DIR/trials``) and
+writes them to metrics.csv: every trial is a `gipipe.scoring.score.run_score` job, so the reference
+is path traced once per stage (the reference cache, and the job records under ``DIR/trials``) and
 the search renders only the backend; a rerun of the same command resumes.
 
 The search, over `search_space` (the fields the backend tunes, each with the values it tries):
@@ -20,10 +20,10 @@ The search, over `search_space` (the fields the backend tunes, each with the val
 
 The incumbent starts at the ``default`` preset (or the cheapest setting within the budget when
 the default is over it). A setting replaces it only when the paired ranking test of
-``gipipe score``'s rankings.csv (`gipipe.scoring.score.rank_pairs` per stage, deltas and standard errors
-combined over the stages as the means are, `gipipe.scoring.score.decide_rankings`: Sidak over the
-round's comparisons at `gipipe.scoring.score.RANKING_ALPHA`) decides it is better, by more than that
-test's practical tolerance (``equivalent``): a difference within the reference's noise is a
+``gipipe score``'s rankings.csv (`gipipe.scoring.score.rank_pairs` per stage, deltas and standard
+errors combined over the stages as the means are, `gipipe.scoring.score.decide_rankings`: Sidak over
+the round's comparisons at `gipipe.scoring.score.RANKING_ALPHA`) decides it is better, by more than
+that test's practical tolerance (``equivalent``): a difference within the reference's noise is a
 tie, and neither a tie nor an equivalent setting is an improvement. Settings over the budget
 (their mean time per frame over the stages) are tried and listed, never chosen.
 
@@ -32,9 +32,9 @@ the AO's, and so is the time per frame.
 
 A stage that is a shot (``--frames``, or ``--frames stage``: its time range, `gipipe.shot`) is
 scored per frame: its error is the frames' mean (their standard errors combined as above), and each
-setting's AO flicker over the shot (metrics.csv's ``shot`` row, `gipipe.scoring.temporal`) is reported
-beside it. Flicker is not optimised: ``--max-flicker`` only rules settings out, as the budget
-does.
+setting's AO flicker over the shot (metrics.csv's ``shot`` row, `gipipe.scoring.temporal`) is
+reported beside it. Flicker is not optimised: ``--max-flicker`` only rules settings out, as the
+budget does.
 
 Outputs under ``--out DIR``:
 
@@ -84,7 +84,8 @@ from gipipe.shot import ShotFrame, parse_frames, shot_units
 log = logging.getLogger("gipipe")
 
 AOV = "ao"
-TUNE_REGION = "surfaces"      # the region rankings.csv ranks (`gipipe.scoring.score.RANKING_REGIONS`)
+TUNE_REGION = "surfaces"      # the region rankings.csv ranks
+                              # (`gipipe.scoring.score.RANKING_REGIONS`)
 # Small by default: a tuning run renders every setting on every stage; the reference is path
 # traced once per stage and cached.
 DEFAULT_RESOLUTION = (64, 64)

@@ -25,8 +25,8 @@ emitting, occluding), a single-sided back face gets albedo 0, and the background
 dome's radiance in ``emission``.
 
 "View space" is the camera's *rigid* frame (`Camera.frame`: a scale, shear or mirror in the camera
-transform is not applied, as in usd-core; see `gipipe.scene.camera.camera_frame`), so lengths in it are
-world units.
+transform is not applied, as in usd-core; see `gipipe.scene.camera.camera_frame`), so lengths in it
+are world units.
 
 Precision: a camera-relative frame, as engines use. Positions are recentred on the camera's
 position in float64 (``p_local = p_world - eye``, world units, no rescale) before the cast to
@@ -97,7 +97,8 @@ class MeshDraw:
     albedo_texture: object = None       # (moderngl.Texture, (wrap_s, wrap_t)) or None
     emission_texture: object = None
     normal_texture: object = None       # tangent-space normal map, as albedo_texture
-    light: str | None = None            # a light shape (`gipipe.scene.lightshapes`): the light's path
+    light: str | None = None            # a light shape (`gipipe.scene.lightshapes`):
+                                        # the light's path
     # An opacity cutout or partial opacity: (moderngl.Texture of the thresholded mask or of the
     # opacity, or None for a constant opacity, (wrap_s, wrap_t), that constant: 0 for a
     # surface cut out everywhere); None for an opaque material.

@@ -21,11 +21,11 @@ W(r) = 1 - r^2 / R^2, and
 
 the paper's AO = 1 - 1/N_d sum (sin h - sin t) W with NVIDIA's per-sample attenuation.
 
-How ``ao`` maps to the contract (`gipipe.scene.effects.AO_DEFINITION`: 1 = unoccluded, cosine-weighted,
-rays bounded by the AO radius in world units): 1 = unoccluded, and R is the contract's radius
-(``radius`` 0 = the stage's ``gipipe:ao:radius``), so nothing beyond R occludes. It is not
-rescaled into a cosine-weighted value: gipipe scores approximations against the reference, and
-this one's bias is the method's. With steps -> inf and no bias, the paper's integral weights
+How ``ao`` maps to the contract (`gipipe.scene.effects.AO_DEFINITION`: 1 = unoccluded,
+cosine-weighted, rays bounded by the AO radius in world units): 1 = unoccluded, and R is the
+contract's radius (``radius`` 0 = the stage's ``gipipe:ao:radius``), so nothing beyond R occludes.
+It is not rescaled into a cosine-weighted value: gipipe scores approximations against the reference,
+and this one's bias is the method's. With steps -> inf and no bias, the paper's integral weights
 directions by solid angle, not by cos(theta), and W by the first hit's distance d:
 
     HBAO:      ao = 1 - 1/(2 pi) int_hemisphere W(d(w)) dw,       W = 1 - d^2 / R^2 (0 beyond R)

@@ -203,7 +203,8 @@ class ShadowView:
     ortho_window: tuple[float, float, float, float] = (0.0, 1.0, 0.0, 1.0)
     tile_tan: float = 1.0
     exclude_mesh: int | None = None
-    exclude_light: str | None = None   # a light's own shape (`gipipe.scene.lightshapes`) is left out
+    exclude_light: str | None = None   # a light's own shape
+                                       # (`gipipe.scene.lightshapes`) is left out
     origin: np.ndarray = field(default_factory=lambda: np.zeros(3))     # world, cube views
     emitter_normal: np.ndarray = field(default_factory=lambda: np.zeros(3))  # 0: isotropic
     direction: np.ndarray = field(default_factory=lambda: np.zeros(3))  # orthographic views

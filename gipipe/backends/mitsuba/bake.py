@@ -542,7 +542,7 @@ class _TexelBaker:
             var = np.zeros_like(mean)
         return mean.reshape(n_texels, -1), var.reshape(n_texels, -1)
 
-    # -- ao: 1 = unoccluded, cosine-weighted, bounded by the AO radius (gipipe.scene.effects) --------
+    # -- ao: 1 = unoccluded, cosine-weighted, bounded by the AO radius (gipipe.scene.effects) --
     def _ao_kernel(self, ts, sl, samples, back: bool = False):
         import drjit as dr
         import mitsuba as mi
@@ -1005,7 +1005,8 @@ class BakeBackend(Backend):
                 result.add("emission", emission)
             result.add("beauty", direct + indirect + emission)
         # Per-frame passes (the real-time cost) plus one "bake" pass, the one-off cost as first
-        # baked (also on a cache hit): gipipe.scoring.score splits passes named "bake*" off the frame.
+        # baked (also on a cache hit): gipipe.scoring.score splits passes named "bake*" off the
+        # frame.
         result.timings_ms = {**timings, "bake": round(lightmaps.bake_ms, 3)}
         atlas = lightmaps.atlas
         result.metadata.update({

@@ -26,8 +26,8 @@ stratified and, over the rotation, uniform, so every estimate below is unbiased)
     SH L2       L_lm = 4 pi / N sum_j L(d_j) Y_lm(d_j) (uniform directions: pdf 1 / (4 pi)),
                 convolved with the clamped cosine (Ramamoorthi & Hanrahan 2001, eq. 8:
                 A_0 = pi, A_1 = 2 pi / 3, A_2 = pi / 4), so E(n) = sum_lm A_l L_lm Y_lm(n) is
-                irradiance [W / unit^2]; the basis and band order are `gipipe.scene.lights`' (its one
-                owner). A constant radiance L gives E = pi L exactly; one distant light of
+                irradiance [W / unit^2]; the basis and band order are `gipipe.scene.lights`' (its
+                one owner). A constant radiance L gives E = pi L exactly; one distant light of
                 irradiance E_0 from l gives E_0 (1/4 + x/2 + (5/32)(3x^2 - 1)), x = n . l: the
                 L2 truncation of E_0 max(x, 0) (1.0625 E_0 at x = 1, not E_0).
     moments     mean and mean square of the hit distance (world units; a miss counts as
@@ -188,9 +188,9 @@ def static_scene(scene):
 @dataclass(eq=False)
 class ProbeField:
     """A baked grid. irradiance_direct, irradiance_indirect: (P, 9, 3) float32 coefficients of
-    E(n) = sum_k c_k Y_k(n) [W / unit^2] (`gipipe.scene.lights`' basis); moments: (P, R, R, 2) float32
-    mean and mean square of the hit distance (world units) per octahedral texel (row = v);
-    valid: (P,) bool (False: inside geometry, filled from its neighbours)."""
+    E(n) = sum_k c_k Y_k(n) [W / unit^2] (`gipipe.scene.lights`' basis); moments:
+    (P, R, R, 2) float32 mean and mean square of the hit distance (world units) per octahedral texel
+    (row = v); valid: (P,) bool (False: inside geometry, filled from its neighbours)."""
 
     grid: ProbeGrid
     irradiance_direct: np.ndarray

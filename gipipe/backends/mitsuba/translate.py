@@ -28,12 +28,12 @@ What is mapped (docs/reference.md has the full table):
     materials  Lambertian ``diffuse`` (reflectance = diffuseColor or its texture); ``principled``
                when metallic > 0 or roughness < 0.5 and ``materials="auto"``; ``twosided`` when
                the mesh is doubleSided (otherwise back faces are black, as in Mitsuba).
-    lights     from the `gipipe.scene.lights.Light` records only: distant -> directional (irradiance),
-               point -> point (intensity), sphere -> sphere shape + area, rect -> rectangle +
-               area, disk -> disk + area, dome -> constant (envmap with its lat-long texture),
-               emissive mesh -> area on that mesh. A light that emits nothing (`Light.emits`:
-               intensity 0) is left out, with a line in the warnings: its answer is the scene
-               without it.
+    lights     from the `gipipe.scene.lights.Light` records only: distant -> directional
+               (irradiance), point -> point (intensity), sphere -> sphere shape + area, rect ->
+               rectangle + area, disk -> disk + area, dome -> constant (envmap with its lat-long
+               texture), emissive mesh -> area on that mesh. A light that emits nothing
+               (`Light.emits`: intensity 0) is left out, with a line in the warnings: its answer is
+               the scene without it.
     camera     `Scene.camera` -> perspective / orthographic sensor with the same window (field
                of view and principal-point offset) and pixel grid, box pixel filter.
 """
@@ -435,8 +435,8 @@ def build_sensor(camera, centre, scale, resolution=None) -> dict:
     """The Mitsuba sensor dict for a `gipipe.scene.camera.Camera` in the (centre, scale) frame.
 
     Pixel (i, j) of the film is pixel (i, j) of the camera: same window, same grid, box filter.
-    The sensor sits at the camera's rigid `Camera.frame` (`gipipe.scene.camera.camera_frame` owns what
-    a scale in the camera transform means), with the clipping range and window as authored.
+    The sensor sits at the camera's rigid `Camera.frame` (`gipipe.scene.camera.camera_frame` owns
+    what a scale in the camera transform means), with the clipping range and window as authored.
     """
     import mitsuba as mi
 

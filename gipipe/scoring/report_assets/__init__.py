@@ -1,1 +1,2 @@
-"""The report page's HTML, JavaScript and CSS (package data; `gipipe.scoring.report` copies them)."""
+"""The report page's HTML, JavaScript and CSS (package data; `gipipe.scoring.report` copies
+them)."""
