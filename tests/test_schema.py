@@ -1,8 +1,7 @@
 """gipipe's codeless USD API schema (`gipipe.backends.schema`, `.schema_gen`): the shipped files are
-what the setting
-declarations give, usd-core knows every attribute's type, fallback and doc, other USD processes
-find it through ``gipipe schema-path``, and ``configure`` applies it without changing what
-gipipe reads."""
+what the setting declarations give, usd-core knows every attribute's type, fallback and doc, other
+USD processes find it through ``gipipe schema-path``, and ``configure`` applies it without
+changing what gipipe reads."""
 from __future__ import annotations
 
 import dataclasses
