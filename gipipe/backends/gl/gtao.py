@@ -64,13 +64,12 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from gipipe.backends.base import (Backend, ContractProfile, RenderResult, Settings,
-                                  ao_radius_setting, frames_setting, setting, warmup_setting)
+from gipipe.backends.base import (ContractProfile, RenderResult, Settings, ao_radius_setting,
+                                  frames_setting, setting, warmup_setting)
 from gipipe.backends.gl import blur as filters
-from gipipe.backends.gl.blur import Targets
 from gipipe.backends.gl.context import (PassTimer, bind_textures, fullscreen_quad, get_context,
                                         load_program, timed)
-from gipipe.backends.gl.gbuffer import render_gbuffer
+from gipipe.backends.gl.frames import Frame, GLBackend
 from gipipe.backends.gl.raster import gbuffer_pass
 from gipipe.backends.passes import Pass, PassGraph
 from gipipe.errors import GipipeError, SettingsError
@@ -434,7 +433,7 @@ def _history_geometry(scene, camera):
     return frame_geometry(scene)
 
 
-class GTAOBackend(Backend):
+class GTAOBackend(GLBackend):
     """``gtao``: horizon-based AO (Jimenez et al. 2016 / XeGTAO). AOV: ``ao``."""
 
     name: ClassVar[str] = "gtao"
@@ -462,18 +461,12 @@ class GTAOBackend(Backend):
         "default": {"slices": 3, "steps": 3},
     }
     effects: ClassVar[frozenset[str]] = frozenset({"ao"})
-    shading: ClassVar[str] = "diffuse"
     screen_space = True
     description: ClassVar[str] = "GTAO (Jimenez et al. 2016, XeGTAO presets) on the moderngl G-buffer"
     contract_profile: ClassVar[ContractProfile] = ContractProfile(
         "low", {"frames": 1, "warmup": 0}, ao_drop=0.05)
 
-    def check_available(self) -> None:
-
-        get_context()
-
     def passes(self, scene, settings: GTAOSettings, plan):
-
         # ao: the prepare and main passes (one timing); each later pass refines the AO.
         chain = [gbuffer_pass(), Pass("ao", reads=("depth", "normal", "albedo"),
                                       writes=("ao_main",))]
@@ -489,28 +482,24 @@ class GTAOBackend(Backend):
 
     def _render(self, scene, settings: GTAOSettings, plan, *, ao_radius: float,
                 camera=None) -> RenderResult:
-        """AO of ``scene`` through ``camera`` (default ``scene.camera``).
-
-        Runs ``settings.warmup`` untimed frames then ``settings.frames`` timed ones (G-buffer,
-        AO, denoise each); the AOV comes from the last frame (all frames are bit-identical).
-        """
-
-        ctx = get_context()
-        timer = PassTimer(ctx)
-        result = RenderResult(self.name, "", settings)
-        ao = self.run_frames(settings, timer, lambda timer, read: self._frame(
-            ctx, scene, settings, camera, timer, ao_radius, read=read,
-            metadata=result.metadata))
-        ao, bent = ao if settings.bent_normals else (ao, None)
+        """AO of ``scene`` through ``camera`` (default ``scene.camera``), on the frame skeleton
+        (`GLBackend.frames_result`): ``settings.warmup`` untimed frames then ``settings.frames``
+        timed ones (`_frame`: AO, denoise, [upsample] on the G-buffer); the AOV comes from the
+        last frame (all frames are bit-identical). With ``temporal_frames`` > 1 it is then
+        averaged with the history (`_accumulate`), once, after the frames."""
+        constants: dict = {}
+        result = self.frames_result(
+            scene, settings, plan, camera=camera,
+            body=lambda frame, read: (self._frame(frame, scene, settings, ao_radius, constants,
+                                                  read=read), []))
+        result.metadata["gtao"] = constants
         if settings.temporal_frames > 1:
-            ao = self._accumulate(scene, settings, camera, ao, timer, result.log)
-        result.add("ao", ao)
-        if bent is not None:
-            result.add("bent_normal", bent)
-        result.timings_ms = timer.ms
-        result.clock = timer.clock
+            timer = PassTimer(get_context())   # the one "temporal" sample, after the frames
+            result.add("ao", self._accumulate(scene, settings, camera, result.aovs["ao"].data,
+                                              timer, result.log))
+            result.timings_ms.update(timer.ms)
         result.log.append(f"gtao {settings.slices}x{settings.steps}, radius "
-                          f"{result.metadata['gtao']['radius']:g}, "
+                          f"{constants['radius']:g}, "
                           f"{settings.denoise_passes} denoise pass(es)")
         return result
 
@@ -547,112 +536,108 @@ class GTAOBackend(Backend):
                    "pixel on average (the rest disoccluded)")
         return (total / count).astype(np.float32)
 
-    def _frame(self, ctx, scene, settings, camera, timer, ao_radius: float, *, read: bool,
-               metadata: dict):
+    def _frame(self, frame: Frame, scene, settings: GTAOSettings, ao_radius: float,
+               constants: dict, *, read: bool) -> dict:
+        """GTAO's passes on ``frame`` (`gipipe.backends.gl.frames.Frame`): prepare + main pass
+        (timed as ``ao``), denoise, [upsample]. Returns, when ``read``, {"ao": (h, w) float32,
+        ["bent_normal": (h, w, 3) float32, world space]}, else {}; the frame's `GTAOConstants`
+        go into ``constants`` (``metadata["gtao"]``)."""
         import moderngl
 
-
-        gbuffer = render_gbuffer(scene, camera, timer=timer)
+        ctx = get_context()
+        gbuffer, timer = frame.gbuffer, frame.timer
         full_size = (gbuffer.width, gbuffer.height)
         full = gtao_constants(settings, gbuffer.camera, full_size, ao_radius=ao_radius,
                               projection=gbuffer.projection, frame_index=frame_index(scene))
-        constants = half_resolution(full, full_size) if settings.downsampling else full
-        w, h = (int(x) for x in constants.viewport_size)
-        metadata["gtao"] = constants.to_dict()
+        c = half_resolution(full, full_size) if settings.downsampling else full
+        w, h = (int(x) for x in c.viewport_size)
+        constants.update(c.to_dict())
         # Target 0: the prepare pass's (depth, normal); 1 and 2: AO (ping-pong for the denoise).
-        targets = [ctx.texture((w, h), 4, dtype="f4")
+        targets = [frame.keep(ctx.texture((w, h), 4, dtype="f4"))
                    for _ in range(2 if settings.denoise_passes == 0 else 3)]
-        framebuffers = [ctx.framebuffer([t]) for t in targets]
+        framebuffers = [frame.keep(ctx.framebuffer([t])) for t in targets]
         bent = None
         if settings.bent_normals:   # the main pass writes both (full resolution only)
-            bent = ctx.texture((w, h), 4, dtype="f4")
+            bent = frame.keep(ctx.texture((w, h), 4, dtype="f4"))
             targets.append(bent)
-            framebuffers.append(ctx.framebuffer([targets[1], bent]))
+            framebuffers.append(frame.keep(ctx.framebuffer([targets[1], bent])))
         main_framebuffer = framebuffers[-1] if bent is not None else framebuffers[1]
         for t in targets:
             t.filter = (moderngl.NEAREST, moderngl.NEAREST)
 
-        upsample_targets = Targets()
-        try:
-            ctx.disable(moderngl.DEPTH_TEST | moderngl.BLEND)
-            ctx.viewport = (0, 0, w, h)
-            with timer("ao"):  # prepare + main pass
-                program = load_program("fullscreen.vert.glsl", "gtao_prepare.frag.glsl",
-                                       {"GTAO_DOWNSAMPLE": int(settings.downsampling),
-                                        "GTAO_ORTHOGRAPHIC": int(constants.orthographic)})
-                _set_common(program, constants)
-                _set_uniform(program, "u_full_window_pixel", full.window_pixel)
-                bind_textures(program, {"u_depth": gbuffer.depth, "u_normal": gbuffer.normal})
-                framebuffers[0].use()
-                vao = fullscreen_quad(ctx, program)
-                vao.render(moderngl.TRIANGLES)
-                vao.release()
+        ctx.disable(moderngl.DEPTH_TEST | moderngl.BLEND)
+        ctx.viewport = (0, 0, w, h)
+        with timer("ao"):  # prepare + main pass
+            program = load_program("fullscreen.vert.glsl", "gtao_prepare.frag.glsl",
+                                   {"GTAO_DOWNSAMPLE": int(settings.downsampling),
+                                    "GTAO_ORTHOGRAPHIC": int(c.orthographic)})
+            _set_common(program, c)
+            _set_uniform(program, "u_full_window_pixel", full.window_pixel)
+            bind_textures(program, {"u_depth": gbuffer.depth, "u_normal": gbuffer.normal})
+            framebuffers[0].use()
+            vao = fullscreen_quad(ctx, program)
+            vao.render(moderngl.TRIANGLES)
+            vao.release()
 
-                program = load_program("fullscreen.vert.glsl", "gtao.frag.glsl", constants.defines)
-                _set_common(program, constants)
-                for name, value in (
-                        ("u_radius_pixels", constants.radius_pixels),
-                        ("u_min_step_pixels", constants.min_step_pixels),
-                        ("u_sample_distribution_power", constants.sample_distribution_power),
-                        ("u_falloff_far", constants.falloff_far),
-                        ("u_falloff_inv_width", constants.falloff_inv_width),
-                        ("u_noise_index_offset", constants.noise_index_offset),
-                        ("u_noise_amount", constants.noise_amount),
-                        ("u_final_value_power", constants.final_value_power),
-                        ("u_output_range", constants.output_range)):
-                    _set_uniform(program, name, value)
-                samplers = {"u_depth_normal": targets[0], "u_albedo": gbuffer.albedo}
-                if settings.depth_mips:
-                    mips, mip_framebuffers = _depth_mip_chain(ctx, targets[0], constants)
-                    targets.extend(mips)                 # released with the frame's targets
-                    framebuffers.extend(mip_framebuffers)
-                    samplers.update({f"u_depth_mip{level}": texture
-                                     for level, texture in enumerate(mips, start=1)})
-                    _set_uniform(program, "u_depth_mip_offset", constants.depth_mip_offset)
-                    ctx.viewport = (0, 0, w, h)
-                bind_textures(program, samplers)     # after the chain's passes, which bind units
-                main_framebuffer.use()
+            program = load_program("fullscreen.vert.glsl", "gtao.frag.glsl", c.defines)
+            _set_common(program, c)
+            for name, value in (
+                    ("u_radius_pixels", c.radius_pixels),
+                    ("u_min_step_pixels", c.min_step_pixels),
+                    ("u_sample_distribution_power", c.sample_distribution_power),
+                    ("u_falloff_far", c.falloff_far),
+                    ("u_falloff_inv_width", c.falloff_inv_width),
+                    ("u_noise_index_offset", c.noise_index_offset),
+                    ("u_noise_amount", c.noise_amount),
+                    ("u_final_value_power", c.final_value_power),
+                    ("u_output_range", c.output_range)):
+                _set_uniform(program, name, value)
+            samplers = {"u_depth_normal": targets[0], "u_albedo": gbuffer.albedo}
+            if settings.depth_mips:
+                mips, mip_framebuffers = _depth_mip_chain(ctx, targets[0], c)
+                for resource in mips + mip_framebuffers:
+                    frame.keep(resource)
+                samplers.update({f"u_depth_mip{level}": texture
+                                 for level, texture in enumerate(mips, start=1)})
+                _set_uniform(program, "u_depth_mip_offset", c.depth_mip_offset)
+                ctx.viewport = (0, 0, w, h)
+            bind_textures(program, samplers)     # after the chain's passes, which bind units
+            main_framebuffer.use()
+            vao = fullscreen_quad(ctx, program)
+            vao.render(moderngl.TRIANGLES)
+            vao.release()
+        current = 1
+        if settings.denoise_passes:
+            with timer("denoise"):
+                program = load_program("fullscreen.vert.glsl", "gtao_denoise.frag.glsl",
+                                       {"GTAO_ORTHOGRAPHIC": int(c.orthographic)})
+                _set_common(program, c)
+                _set_uniform(program, "u_plane_tolerance", c.plane_tolerance)
+                _set_uniform(program, "u_normal_cos_tolerance", c.normal_cos_tolerance)
                 vao = fullscreen_quad(ctx, program)
-                vao.render(moderngl.TRIANGLES)
+                for index in range(settings.denoise_passes):
+                    last_pass = index == settings.denoise_passes - 1
+                    _set_uniform(program, "u_output_max",
+                                 c.denoise_output_max if last_pass else 1e30)
+                    bind_textures(program, {"u_packed": targets[current]})
+                    framebuffers[3 - current].use()
+                    vao.render(moderngl.TRIANGLES)
+                    current = 3 - current
                 vao.release()
-            current = 1
-            if settings.denoise_passes:
-                with timer("denoise"):
-                    program = load_program("fullscreen.vert.glsl", "gtao_denoise.frag.glsl",
-                                           {"GTAO_ORTHOGRAPHIC": int(constants.orthographic)})
-                    _set_common(program, constants)
-                    _set_uniform(program, "u_plane_tolerance", constants.plane_tolerance)
-                    _set_uniform(program, "u_normal_cos_tolerance", constants.normal_cos_tolerance)
-                    vao = fullscreen_quad(ctx, program)
-                    for index in range(settings.denoise_passes):
-                        last_pass = index == settings.denoise_passes - 1
-                        _set_uniform(program, "u_output_max",
-                                     constants.denoise_output_max if last_pass else 1e30)
-                        bind_textures(program, {"u_packed": targets[current]})
-                        framebuffers[3 - current].use()
-                        vao.render(moderngl.TRIANGLES)
-                        current = 3 - current
-                    vao.release()
-            result = targets[current]
-            if settings.downsampling:
-
-                with timer("upsample"):   # (ao, depth, ...) is the blur's packed layout
-                    result = filters.depth_aware_upsample(
-                        upsample_targets, result, None, gbuffer, settings.downsampling, 0.0,
-                        UPSAMPLE_DEPTH_THRESHOLD * constants.radius, packed=True)
-            if not read:
-                return None
-            rw, rh = result.size
-            data = np.frombuffer(result.read(), np.float32).reshape(rh, rw, result.components)
-            ao = np.ascontiguousarray(data[::-1, :, 0])
-            if bent is None:
-                return ao
+        result = targets[current]
+        if settings.downsampling:
+            with timer("upsample"):   # (ao, depth, ...) is the blur's packed layout
+                result = filters.depth_aware_upsample(
+                    frame.targets, result, None, gbuffer, settings.downsampling, 0.0,
+                    UPSAMPLE_DEPTH_THRESHOLD * c.radius, packed=True)
+        if not read:
+            return {}
+        rw, rh = result.size
+        data = np.frombuffer(result.read(), np.float32).reshape(rh, rw, result.components)
+        aovs = {"ao": np.ascontiguousarray(data[::-1, :, 0])}
+        if bent is not None:
             view = np.frombuffer(bent.read(), np.float32).reshape(h, w, 4)[::-1, :, :3]
             # view -> world: the transpose of view_from_world's rotation (a rigid frame).
             rotation = np.asarray(gbuffer.view_from_world, np.float64)[:3, :3]
-            return ao, np.ascontiguousarray((view @ rotation).astype(np.float32))
-        finally:
-            upsample_targets.release()
-            for obj in framebuffers + targets:
-                obj.release()
-            gbuffer.release()
+            aovs["bent_normal"] = np.ascontiguousarray((view @ rotation).astype(np.float32))
+        return aovs

@@ -80,9 +80,9 @@ import numpy as np
 from gipipe.backends.base import RenderResult, Settings, ao_radius_setting, setting
 from gipipe.backends.gl import blur as filters
 from gipipe.backends.gl.context import load_program
-from gipipe.backends.gl.screen_space import (Frame, ScreenSpaceBackend, ScreenSpaceSettings,
-                                             ao_passes, blur_and_upsample, gbuffer_pass,
-                                             read_outputs)
+from gipipe.backends.gl.frames import Frame
+from gipipe.backends.gl.screen_space import (ScreenSpaceBackend, ScreenSpaceSettings, ao_passes,
+                                             blur_and_upsample, gbuffer_pass, read_outputs)
 from gipipe.backends.passes import PassGraph
 
 # ---- Defaults, each with why -----------------------------------------------------------------

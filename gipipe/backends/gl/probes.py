@@ -43,12 +43,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gipipe.backends.base import (Backend, ContractProfile, RenderResult, Settings, frames_setting,
+from gipipe.backends.base import (ContractProfile, RenderResult, Settings, frames_setting,
                                   require_ray_tracing, setting, warmup_setting)
-from gipipe.backends.gl.context import (PassTimer, bind_textures, fullscreen_quad, get_context,
-                                        load_program)
-from gipipe.backends.gl.gbuffer import read_texture, render_gbuffer
-from gipipe.backends.gl.raster import direct_radiance, gbuffer_pass, lighting_passes, shade_direct
+from gipipe.backends.gl.context import bind_textures, fullscreen_quad, get_context, load_program
+from gipipe.backends.gl.frames import Frame, GLBackend
+from gipipe.backends.gl.gbuffer import read_texture
+from gipipe.backends.gl.raster import direct_radiance, gbuffer_pass, lighting_passes
 from gipipe.backends.mitsuba.probes import PROBES_VERSION, bake_probes
 from gipipe.backends.passes import Pass, PassGraph
 from gipipe.backends.probeview import ProbeView
@@ -180,7 +180,7 @@ def probe_textures(ctx, field) -> tuple[object, object, int]:
     return textures[0], textures[1], columns
 
 
-class ProbesBackend(Backend):
+class ProbesBackend(GLBackend):
     """Irradiance probes (Mitsuba bake, DDGI view); module doc. AOVs direct, indirect, emission,
     beauty."""
 
@@ -200,9 +200,8 @@ class ProbesBackend(Backend):
                    "moderngl over raster's direct light")
 
     def check_available(self) -> None:
-
         require_ray_tracing(self.name)
-        get_context()
+        super().check_available()
 
     def probe_view(self, scene, settings: ProbeSettings):
         """The baked grid as `gipipe preview --probes` draws it (`gipipe.backends.probeview`):
@@ -229,13 +228,14 @@ class ProbesBackend(Backend):
                                              "emission": ("emission",), "beauty": beauty})
 
     def _render(self, scene, settings: ProbeSettings, plan, *, ao_radius: float) -> RenderResult:
+        """The view on the frame skeleton (`GLBackend.frames_result`: the G-buffer and, with
+        ``direct = raster``, raster's direct light per frame), after the one-off bake (when the
+        schedule has it: a plan whose AOVs read the probes)."""
         import moderngl
-
 
         s = settings
         ctx = get_context()
-        run = self.schedule(scene, s, plan)
-        field = bake_probes(scene, s) if "bake" in run else None
+        field = bake_probes(scene, s) if "bake" in self.schedule(scene, s, plan) else None
         textures = probe_textures(ctx, field) if field is not None else None
         program = load_program("fullscreen.vert.glsl", "probes.frag.glsl")
         camera = scene.camera
@@ -252,11 +252,10 @@ class ProbesBackend(Backend):
             program["u_world_from_view"].write(
                 np.ascontiguousarray(rigid[:3, :3].T, np.float32).tobytes())
 
-        def render_frame(timer, read: bool):
-            gbuffer = render_gbuffer(scene, timer=timer)
-            lighting = shade_direct(scene, gbuffer, timer=timer) if "direct" in run else None
-            if "probe_lighting" in run:
-                with timer("probe_lighting"):
+        def body(frame: Frame, read: bool):
+            gbuffer = frame.gbuffer
+            if "probe_lighting" in frame.schedule:
+                with frame.timer("probe_lighting"):
                     fbo.use()
                     ctx.viewport = (0, 0, w, h)
                     fbo.clear(0.0, 0.0, 0.0, 0.0)
@@ -266,45 +265,37 @@ class ProbesBackend(Backend):
                                             "u_albedo": gbuffer.albedo, "u_sh": textures[0],
                                             "u_moments": textures[1]})
                     quad.render()
-            if read:
-                return gbuffer, lighting
-            gbuffer.release()
-            if lighting is not None:
-                lighting.release()
-
-        timer = PassTimer(ctx)
-        gbuffer, lighting = self.run_frames(s, timer, render_frame)
-        try:
+            if not read:
+                return {}, []
             albedo = gbuffer.read("albedo")[..., :3]
             geometry = gbuffer.read("normal")[..., 3:4] > 0
             emission = gbuffer.read("emission")[..., :3]
             indirect, baked_direct = (read_texture(t)[..., :3] for t in outputs)
             direct = baked_direct if s.direct == "probes" else \
-                direct_radiance(lighting, albedo, geometry)
+                direct_radiance(frame.lighting, albedo, geometry)
+            zero = np.zeros_like(albedo)
+            direct = direct if "direct" in plan else zero
+            indirect = indirect if "indirect" in plan else zero
+            aovs = {name: image for name, image in (("direct", direct), ("indirect", indirect),
+                                                    ("emission", emission))
+                    if name in plan.aovs}
+            if "beauty" in plan.aovs:
+                # Emission (light shapes, emissive faces, the sky) is always part of beauty
+                # (base.py).
+                aovs["beauty"] = direct + indirect + emission
+            return aovs, []
+
+        try:
+            result = self.frames_result(scene, s, plan, body)
         finally:
-            gbuffer.release()
-            if lighting is not None:
-                lighting.release()
             for resource in [quad, fbo, *outputs, *(textures[:2] if textures else ())]:
                 resource.release()
-
-        result = RenderResult(self.name, s.preset, s, clock=timer.clock)
-        zero = np.zeros_like(albedo)
-        direct = direct if "direct" in plan else zero
-        indirect = indirect if "indirect" in plan else zero
-        for name, image in (("direct", direct), ("indirect", indirect), ("emission", emission)):
-            if name in plan.aovs:
-                result.add(name, image)
-        if "beauty" in plan.aovs:
-            # Emission (light shapes, emissive faces, the sky) is always part of beauty (base.py).
-            result.add("beauty", direct + indirect + emission)
-        frame_ms = timer.ms
+        frame_ms = result.timings_ms
         # The one-off bake first (as first baked, also on a cache hit: gipipe.scoring.score splits
         # passes named "bake*" off the frame), then the per-frame passes in schedule order.
         result.timings_ms = ({"bake": round(field.bake_ms, 3)} if field is not None else {}) \
             | frame_ms
         result.metadata["frame_ms"] = round(sum(frame_ms.values()), 4)
-        result.metadata.update(timer.notes)   # e.g. raster's shadow maps rendered / reused
         if field is not None:
             grid = field.grid
             result.metadata.update({
@@ -320,5 +311,5 @@ class ProbesBackend(Backend):
             result.log.append(f"probes: {grid.count} probes x {field.bytes // grid.count} bytes "
                               f"= {field.bytes} bytes resident; visibility {s.visibility}, "
                               f"direct from {s.direct}; view {sum(frame_ms.values()):.2f} ms "
-                              f"per frame ({timer.clock})")
+                              f"per frame ({result.clock})")
         return result

@@ -7,28 +7,29 @@ What lives here, so that no backend imports another:
   `KernelSettings`: SSAO's and SSDO's kernel) and their quality ladder (`QUALITY_PRESETS`);
 - their pass declarations (`ao_passes`, `screen_space_passes`, `thesis_passes`, with the
   G-buffer and lighting passes of `gipipe.backends.gl.raster`);
-- the frame skeleton (`ScreenSpaceBackend.frames_result`): per frame, the targets, the
-  G-buffer and, when the pass graph's schedule has the ``direct`` pass, the raster pass' light;
-  a backend's ``body`` draws its own passes on them (`Frame`); everything is released after;
+- their base class (`ScreenSpaceBackend`), on the frame skeleton every GL backend shares
+  (`gipipe.backends.gl.frames`: the targets, the G-buffer and the raster pass' light per frame;
+  a backend's ``body`` draws its own passes on them);
 - the passes after the AO pass: `blur_and_upsample`, `composite`, `blur_and_compose`, and the
   read-back (`read_outputs`).
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Callable, ClassVar
+from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
-from gipipe.backends.base import (Backend, ContractProfile, RenderResult, Settings,
-                                  frames_setting, setting, warmup_setting)
+from gipipe.backends.base import (ContractProfile, Settings, frames_setting, setting,
+                                  warmup_setting)
 from gipipe.backends.gl import blur as filters
 from gipipe.backends.gl import thesis
 from gipipe.backends.gl.blur import ambient_of
-from gipipe.backends.gl.context import PassTimer, get_context, load_program
-from gipipe.backends.gl.gbuffer import read_texture, render_gbuffer
-from gipipe.backends.gl.raster import gbuffer_pass, lighting_passes, shade_direct
+from gipipe.backends.gl.context import load_program
+from gipipe.backends.gl.frames import Frame, GLBackend
+from gipipe.backends.gl.gbuffer import read_texture
+from gipipe.backends.gl.raster import gbuffer_pass, lighting_passes
 from gipipe.backends.passes import Pass, PassGraph
 from gipipe.errors import SettingsError
 
@@ -167,87 +168,13 @@ QUALITY_PRESETS = {
 }
 
 
-# --------------------------------------------------------------------------------------------
-# The frame skeleton
-# --------------------------------------------------------------------------------------------
+class ScreenSpaceBackend(GLBackend):
+    """``ssao``, ``ssdo`` and ``hbao``: the frame skeleton of every GL backend
+    (`gipipe.backends.gl.frames.GLBackend.frames_result`) and the contract tests' profile they
+    share; the rest of their common plumbing is this module's functions."""
 
-@dataclass
-class Frame:
-    """One frame of a screen-space backend, as the skeleton hands it to a backend's ``body``:
-    the render ``targets``, the ``gbuffer``, the raster pass' ``lighting`` (None when the
-    schedule has no ``direct`` pass), the ``schedule`` (pass names) and the ``timer``.
-    `keep` registers what else the body allocates (SSDO's second layer) to be released after
-    the frame."""
-
-    targets: filters.Targets
-    gbuffer: object
-    lighting: object | None
-    schedule: tuple[str, ...]
-    timer: object
-    kept: list = field(default_factory=list)
-
-    def keep(self, resource):
-        """Release ``resource`` (anything with ``release()``) after the frame; returns it."""
-        self.kept.append(resource)
-        return resource
-
-    def geometry(self, downsampling: int):
-        """(position, normal) textures the AO pass reads: the G-buffer's, or with
-        ``downsampling`` > 0 the downsample pass' (timed as ``downsample``)."""
-        if not downsampling:
-            return self.gbuffer.position, self.gbuffer.normal
-        with self.timer("downsample"):
-            low = filters.downsample_gbuffer(self.targets, self.gbuffer, downsampling)
-        return low.position, low.normal
-
-    def release(self) -> None:
-        self.targets.release()
-        if self.lighting is not None:
-            self.lighting.release()
-        for resource in reversed(self.kept):
-            resource.release()
-        self.gbuffer.release()
-
-
-class ScreenSpaceBackend(Backend):
-    """The frame loop and G-buffer plumbing common to ``ssao``, ``ssdo`` and ``hbao``."""
-
-    shading: ClassVar[str] = "diffuse"     # the raster pass' Lambertian shading
     contract_profile: ClassVar[ContractProfile] = ContractProfile(
         "low", {"frames": 1, "warmup": 0}, ao_drop=0.02)
-
-    def check_available(self) -> None:
-        get_context()
-
-    def frames_result(self, scene, settings, plan, body: Callable[[Frame, bool], tuple],
-                      camera=None) -> RenderResult:
-        """The frame skeleton: per warm-up and timed frame (`Backend.run_frames`) the targets,
-        the G-buffer of ``scene`` through ``camera`` (default ``scene.camera``) and, when the
-        schedule (`Backend.schedule`) has the ``direct`` pass, the raster pass' light; then
-        ``body(frame, read) -> (aovs, log)`` draws the backend's passes; everything is released
-        after the frame. The result holds the last frame's AOVs and the timed frames' per-pass
-        medians."""
-        run = self.schedule(scene, settings, plan)
-
-        def render_frame(timer, read: bool):
-            targets = filters.Targets()
-            gbuffer = render_gbuffer(scene, camera, timer=timer)
-            frame = Frame(targets, gbuffer, None, run, timer)
-            try:
-                if "direct" in run:
-                    frame.lighting = shade_direct(scene, gbuffer, timer=timer)
-                return body(frame, read)
-            finally:
-                frame.release()
-
-        timer = PassTimer(get_context())
-        aovs, log = self.run_frames(settings, timer, render_frame)
-        result = RenderResult(self.name, "", settings, timings_ms=timer.ms, clock=timer.clock)
-        result.metadata.update(timer.notes)
-        for name, data in aovs.items():
-            result.add(name, data)
-        result.log.extend(log)
-        return result
 
 
 # --------------------------------------------------------------------------------------------
@@ -383,7 +310,7 @@ def read_outputs(outputs: dict, plan) -> dict:
 
 
 def thesis_body(settings, plan, radius: float, indirect_radius):
-    """The ``body`` of `ScreenSpaceBackend.frames_result` for ``method = "thesis"``
+    """The ``body`` of `GLBackend.frames_result` for ``method = "thesis"``
     (`gipipe.backends.gl.thesis`); ``indirect_radius`` None = SSAO, else SSDO. The light is
     there when the schedule has the raster pass' (`thesis_passes`: a plan with radiance)."""
     ssdo = indirect_radius is not None

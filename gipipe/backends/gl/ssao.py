@@ -57,11 +57,11 @@ import numpy as np
 from gipipe.backends.base import RenderResult, ao_radius_setting, setting
 from gipipe.backends.gl import blur as filters
 from gipipe.backends.gl.context import load_program
-from gipipe.backends.gl.screen_space import (QUALITY_PRESETS, Frame, KernelSettings,
-                                             ScreenSpaceBackend, blur_and_compose, frame_log,
-                                             noise_texture, projection_uniform, read_outputs,
-                                             sample_kernel, screen_space_passes, thesis_body,
-                                             thesis_passes)
+from gipipe.backends.gl.frames import Frame
+from gipipe.backends.gl.screen_space import (QUALITY_PRESETS, KernelSettings, ScreenSpaceBackend,
+                                             blur_and_compose, frame_log, noise_texture,
+                                             projection_uniform, read_outputs, sample_kernel,
+                                             screen_space_passes, thesis_body, thesis_passes)
 from gipipe.shot import frame_index
 
 # --------------------------------------------------------------------------------------------

@@ -72,15 +72,15 @@ from gipipe.backends.base import RenderResult, ao_radius_setting, setting
 from gipipe.backends.gl import blur as filters
 from gipipe.backends.gl.blur import ambient_of
 from gipipe.backends.gl.context import bind_textures, get_context, load_program
+from gipipe.backends.gl.frames import Frame
 from gipipe.backends.gl.gbuffer import (GBUFFER_TARGETS, GBuffer, cutout_samplers,
                                         gbuffer_textures, geometry_program, scene_geometry,
                                         set_draw_material)
 from gipipe.backends.gl.raster import shade_direct
-from gipipe.backends.gl.screen_space import (QUALITY_PRESETS, Frame, KernelSettings,
-                                             ScreenSpaceBackend, blur_and_compose, frame_log,
-                                             noise_texture, projection_uniform, read_outputs,
-                                             sample_kernel, screen_space_passes, thesis_body,
-                                             thesis_passes)
+from gipipe.backends.gl.screen_space import (QUALITY_PRESETS, KernelSettings, ScreenSpaceBackend,
+                                             blur_and_compose, frame_log, noise_texture,
+                                             projection_uniform, read_outputs, sample_kernel,
+                                             screen_space_passes, thesis_body, thesis_passes)
 from gipipe.backends.passes import Pass
 from gipipe.errors import SettingsError
 
