@@ -46,7 +46,8 @@ Presets: ``low`` 1x2, ``medium`` 2x2, ``high`` 3x3 (= ``default``), ``ultra`` 9x
 as XeGTAO's quality ladder; ``high-multibounce`` adds the multi-bounce fit; ``high-half`` runs
 ``high`` at half resolution; ``high-temporal`` rotates its noise every frame (XeGTAO with TAA),
 ``high-taa`` averages 8 such frames reprojected (docs/realtime.md); ``xegtao`` is XeGTAO's defaults (above).
-Passes timed: ``gbuffer``, ``ao`` (prepare + main pass), ``denoise``, [``upsample``].
+Passes timed: ``gbuffer``, ``ao`` (prepare + main pass), ``denoise``, [``upsample``] per frame
+(the frame skeleton, `gipipe.backends.gl.frames`), [``temporal``] once after the frames.
 
 Half resolution (``downsampling = 1``, as SSAO's): the prepare pass takes each 2x2 block's
 nearest texel, moved along its tangent plane to the half-resolution texel's centre (so planes stay
@@ -488,10 +489,11 @@ class GTAOBackend(GLBackend):
         last frame (all frames are bit-identical). With ``temporal_frames`` > 1 it is then
         averaged with the history (`_accumulate`), once, after the frames."""
         constants: dict = {}
-        result = self.frames_result(
-            scene, settings, plan, camera=camera,
-            body=lambda frame, read: (self._frame(frame, scene, settings, ao_radius, constants,
-                                                  read=read), []))
+
+        def body(frame: Frame, read: bool):
+            return self._frame(frame, scene, settings, ao_radius, constants, read=read), []
+
+        result = self.frames_result(scene, settings, plan, body, camera=camera)
         result.metadata["gtao"] = constants
         if settings.temporal_frames > 1:
             timer = PassTimer(get_context())   # the one "temporal" sample, after the frames
@@ -499,8 +501,7 @@ class GTAOBackend(GLBackend):
                                               timer, result.log))
             result.timings_ms.update(timer.ms)
         result.log.append(f"gtao {settings.slices}x{settings.steps}, radius "
-                          f"{constants['radius']:g}, "
-                          f"{settings.denoise_passes} denoise pass(es)")
+                          f"{constants['radius']:g}, {settings.denoise_passes} denoise pass(es)")
         return result
 
     def _accumulate(self, scene, settings: GTAOSettings, camera, ao: np.ndarray, timer,
