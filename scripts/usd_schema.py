@@ -16,7 +16,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from gipipe.backends.schema import SCHEMA_DIR  # noqa: E402
-from gipipe.backends.schema_gen import generated_schema_text, plug_info_text, write_schema  # noqa: E402
+from gipipe.backends.schema_gen import (generated_schema_text, plug_info_text,  # noqa: E402
+                                        write_schema)
 
 
 def main() -> int:
