@@ -35,9 +35,9 @@ from pathlib import Path
 from gipipe.backends.schema import apply as apply_schema
 from gipipe.errors import GipipeError, StageError
 from gipipe.io.atomic import atomic_path
-from gipipe.scene import MAX_RESOLUTION, _stage_settings, load_stage, open_stage
+from gipipe.scene import MAX_RESOLUTION, load_stage, open_stage, render_settings_prim
 from gipipe.scene.effects import EFFECTS, parse_effects
-from gipipe.scene.layers import _preflight_layers
+from gipipe.scene.layers import preflight_layers
 
 DEFAULT_SETTINGS_PATH = "/Render/Settings"
 # Root-layer metadata a sublayering layer must carry over for the composed stage to mean the same.
@@ -90,7 +90,7 @@ def _settings_prim(stage):
     from pxr import Sdf, UsdRender
 
 
-    rs = _stage_settings(stage, None)
+    rs = render_settings_prim(stage)
     if rs is not None:
         return rs
     scope = Sdf.Path(DEFAULT_SETTINGS_PATH).GetParentPath()
@@ -183,7 +183,7 @@ def configure(stage_path: str | os.PathLike, *, effects: list[str] | None = None
         # The asset's layers as `load_stage` composes them (its .mtlx arcs translated), held
         # so that composing the new layer over them reuses them: usd-core alone cannot read a
         # .mtlx and printed its composition error. Only this new layer is ever saved.
-        held = _preflight_layers(file)
+        held = preflight_layers(file)
     else:
         # In place: the edits go to the stage's own layer in memory (its relative sublayers and
         # asset paths keep resolving), `_save` exports it over the file; a failure drops them.

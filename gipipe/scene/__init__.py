@@ -17,9 +17,9 @@ from gipipe.scene.geometry import GPRIM_TYPES, fan_triangulate
 from gipipe.scene.layers import open_stage
 from gipipe.scene.loader import load_stage
 from gipipe.scene.model import DIGEST_SKIPS, Material, Mesh, Scene, StageSettings, Texture
-from gipipe.scene.settings import DEFAULT_RESOLUTION, MAX_RESOLUTION, _stage_settings
+from gipipe.scene.settings import DEFAULT_RESOLUTION, MAX_RESOLUTION, render_settings_prim
 from gipipe.scene.world import Triangles
 
 __all__ = ["DEFAULT_RESOLUTION", "DIGEST_SKIPS", "GPRIM_TYPES", "MAX_RESOLUTION", "Material",
            "Mesh", "Scene", "StageSettings", "Texture", "Triangles", "fan_triangulate",
-           "load_stage", "open_stage", "_stage_settings"]
+           "load_stage", "open_stage", "render_settings_prim"]

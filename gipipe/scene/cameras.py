@@ -11,7 +11,7 @@ from pxr import UsdGeom
 
 from gipipe.scene.camera import Camera, aperture_window, camera_frame, conform_window
 from gipipe.errors import StageError
-from gipipe.scene.geometry import _check_transform, _gf_matrix
+from gipipe.scene.geometry import check_transform, gf_matrix
 
 if TYPE_CHECKING:
     from gipipe.scene.loader import _Loader
@@ -50,8 +50,8 @@ def _make_camera(loader: _Loader, prim, resolution, policy: str, file: Path) -> 
 
     path = str(prim.GetPath())
     gf = UsdGeom.Camera(prim).GetCamera(loader.time)
-    to_world = _gf_matrix(gf.transform)
-    _check_transform(to_world, file, path)
+    to_world = gf_matrix(gf.transform)
+    check_transform(to_world, file, path)
     projection = "orthographic" if gf.projection == gf.Orthographic else "perspective"
     values = [gf.focalLength, gf.horizontalAperture, gf.verticalAperture,
               gf.horizontalApertureOffset, gf.verticalApertureOffset]

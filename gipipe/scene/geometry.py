@@ -14,12 +14,14 @@ from gipipe.errors import StageError
 GPRIM_TYPES = ("Cube", "Sphere", "Cylinder", "Cone", "Capsule", "Plane")
 
 
-def _gf_matrix(m) -> np.ndarray:
+def gf_matrix(m) -> np.ndarray:
     """Gf.Matrix4d (row vectors) -> numpy (4, 4) float64 (column vectors)."""
     return np.array(m, dtype=np.float64).reshape(4, 4).T
 
 
-def _check_transform(xf: np.ndarray, file, prim) -> None:
+def check_transform(xf: np.ndarray, file, prim) -> None:
+    """Refuse a (4, 4) local-to-world matrix that is not finite or is singular (one line
+    naming ``prim``)."""
     if not np.all(np.isfinite(xf)):
         raise StageError(file, "transform is not finite (NaN or Inf)", prim)
     s = np.linalg.svd(xf[:3, :3], compute_uv=False)
@@ -27,8 +29,8 @@ def _check_transform(xf: np.ndarray, file, prim) -> None:
         raise StageError(file, "transform is singular (a zero scale collapses the geometry)", prim)
 
 
-def _check_transforms(transforms: np.ndarray, prims: list[str], file) -> None:
-    """`_check_transform` for (K, 4, 4) matrices at once; the error names the first bad prim.
+def check_transforms(transforms: np.ndarray, prims: list[str], file) -> None:
+    """`check_transform` for (K, 4, 4) matrices at once; the error names the first bad prim.
 
     Singular: |det A| <= 1e-12 * |a1| |a2| |a3| (Hadamard's bound, so scale-invariant).
     """
@@ -66,7 +68,7 @@ def fan_triangulate(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.stack([base, base + k + 1, base + k + 2], axis=1), tri_face
 
 
-def _normalise(n: np.ndarray, fallback: np.ndarray) -> tuple[np.ndarray, int]:
+def normalise(n: np.ndarray, fallback: np.ndarray) -> tuple[np.ndarray, int]:
     """Unit normals; zero-length or non-finite ones are replaced by ``fallback`` (counted)."""
     length = np.sqrt(np.einsum("ij,ij->i", n, n))
     bad = ~np.isfinite(length) | (length <= 1e-30)
@@ -88,12 +90,12 @@ def _cross(a: list[np.ndarray], b: list[np.ndarray]) -> list[np.ndarray]:
     return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
 
 
-# Triangles per chunk in `_cull_zero_area`: the temporaries stay in cache (2x faster than one
+# Triangles per chunk in `cull_zero_area`: the temporaries stay in cache (2x faster than one
 # pass over 400k triangles, measured on the load benchmark).
 CULL_CHUNK = 16384
 
 
-def _cull_zero_area(points: np.ndarray, corners: np.ndarray | None = None
+def cull_zero_area(points: np.ndarray, corners: np.ndarray | None = None
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(e1 x e2 (3, T) float64, |e1 x e2| (T,), keep (T,) bool) of triangles whose corners are
     ``points[corners]`` (3T corner indices; None: ``points`` are the (3T, 3) corners), with e1,
@@ -133,7 +135,7 @@ def _cull_zero_area(points: np.ndarray, corners: np.ndarray | None = None
 
 
 @dataclass
-class _Topology:
+class Topology:
     """Triangulation of one mesh: what primvar expansion needs."""
 
     n_points: int
@@ -144,7 +146,7 @@ class _Topology:
     point_ids: np.ndarray  # (3T,) source point
 
 
-def _expand(values, indices, interpolation: str, topo: _Topology, width: int, file, prim,
+def expand_primvar(values, indices, interpolation: str, topo: Topology, width: int, file, prim,
             name: str) -> np.ndarray:
     """Primvar values -> per-corner (3T, width) float64, checking the length per interpolation.
 
@@ -188,7 +190,7 @@ def _expand(values, indices, interpolation: str, topo: _Topology, width: int, fi
     return data[topo.tri_fv]
 
 
-def _primvar(prim, name: str, time, authored: set[str] | None = None):
+def read_primvar(prim, name: str, time, authored: set[str] | None = None):
     """(values, indices, interpolation) of an authored primvar, or None.
 
     authored: the prim's authored property names, when the caller has them (saves a lookup).
@@ -205,7 +207,7 @@ def _primvar(prim, name: str, time, authored: set[str] | None = None):
     return values, indices, pv.GetInterpolation()
 
 
-def _split_by_material(record: dict, face_materials: np.ndarray, subset_paths: dict) -> list:
+def split_by_material(record: dict, face_materials: np.ndarray, subset_paths: dict) -> list:
     """One `Mesh` record per material of a mesh with per-face materials (GeomSubsets).
 
     Every piece keeps the whole mesh's points (the same array) and bounds and takes its own

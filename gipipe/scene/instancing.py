@@ -9,7 +9,7 @@ import numpy as np
 from pxr import Sdf, Usd, UsdGeom, UsdLux, Vt
 
 from gipipe.errors import StageError
-from gipipe.scene.geometry import GPRIM_TYPES, _check_transforms, _gf_matrix
+from gipipe.scene.geometry import GPRIM_TYPES, check_transforms, gf_matrix
 from gipipe.scene.model import Mesh
 
 MATERIAL_BINDING = "material:binding"   # prefix of direct and collection binding properties
@@ -211,7 +211,7 @@ class _Instancing:
                 is_mesh = child.IsA(UsdGeom.Mesh)
                 if not (is_mesh or child.GetTypeName() in GPRIM_TYPES):
                     continue
-                own = _gf_matrix(self.xform_cache.ComputeRelativeTransform(child, proto)[0])
+                own = gf_matrix(self.xform_cache.ComputeRelativeTransform(child, proto)[0])
                 material = self._bound_material(child)
                 mesh = (self._read_mesh(child, material) if is_mesh
                         else self._gprim_mesh(child, material))
@@ -238,7 +238,7 @@ class _Instancing:
             numeric = [j for j, w in enumerate(worlds) if isinstance(w, np.ndarray)]
             stacked[numeric] = np.stack([worlds[j] for j in numeric])
         if len(worlds):
-            _check_transforms(stacked, paths, self.file)
+            check_transforms(stacked, paths, self.file)
         kept, remap, offset = [], {}, 0
         for index in live:
             m = self.meshes[index]

@@ -16,7 +16,7 @@ from gipipe.scene.materialx import is_mtlx, translate_mtlx_arcs
 
 
 @contextlib.contextmanager
-def _captured_stderr(sink: list[str]):
+def captured_stderr(sink: list[str]):
     """Capture what usd-core's C++ diagnostics print to fd 2, so gipipe can report it itself."""
     try:
         fd = os.dup(2)
@@ -35,7 +35,7 @@ def _captured_stderr(sink: list[str]):
             sink.extend(line.strip() for line in text.splitlines() if line.strip())
 
 
-def _tf_message(exc: Exception) -> str:
+def tf_message(exc: Exception) -> str:
     """The first readable message of a Tf.ErrorException."""
     text = str(exc)
     found = re.findall(r":\s'(.*?)'\s*(?:\n|$)", text, flags=re.S)
@@ -61,7 +61,7 @@ def _not_a_regular_file(path: str) -> str | None:
     return "is a directory" if stat.S_ISDIR(mode) else "is not a regular file (a pipe or device)"
 
 
-def _preflight_layers(root: Path) -> list:
+def preflight_layers(root: Path) -> list:
     """Open the root layer and, transitively, every layer its sublayers, references and
     payloads name (in any variant), refusing any that is not a regular file before usd-core
     composes (and would block reading a pipe). Returns the open layers: holding them lets
@@ -109,7 +109,7 @@ def open_stage(path: str | os.PathLike):
     """Open a USD stage; any failure becomes a `StageError` naming the file.
 
     Only regular files are opened (the stage and every layer it names, see
-    `_preflight_layers`), so a pipe or a device named like a layer cannot block or flood it.
+    `preflight_layers`), so a pipe or a device named like a layer cannot block or flood it.
     """
 
     path = Path(path)
@@ -124,14 +124,14 @@ def open_stage(path: str | os.PathLike):
         raise StageError(path, why)
     diagnostics: list[str] = []
     try:
-        with _captured_stderr(diagnostics):
-            held = _preflight_layers(path)
+        with captured_stderr(diagnostics):
+            held = preflight_layers(path)
             stage = Usd.Stage.Open(str(path), Usd.Stage.LoadAll)
             del held
     except GipipeError:
         raise
     except Tf.ErrorException as exc:
-        raise StageError(path, f"cannot be read: {_tf_message(exc)[:MAX_MESSAGE]}") from None
+        raise StageError(path, f"cannot be read: {tf_message(exc)[:MAX_MESSAGE]}") from None
     except Exception as exc:  # usd-core raises plain RuntimeError for some malformed crate files
         raise StageError(path, "cannot be read: "
                                f"{' '.join(str(exc).split())[:MAX_MESSAGE]}") from None

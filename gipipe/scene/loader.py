@@ -20,15 +20,15 @@ from gipipe.scene.lights import Light
 from gipipe.scene.materialx import translation_notes
 from gipipe.scene.bound_materials import _MaterialBinding
 from gipipe.scene.cameras import _choose_camera, _make_camera
-from gipipe.scene.geometry import GPRIM_TYPES, _check_transform, _gf_matrix
+from gipipe.scene.geometry import GPRIM_TYPES, check_transform, gf_matrix
 from gipipe.scene.instancing import _Instancing
-from gipipe.scene.layers import _captured_stderr, _tf_message, open_stage
+from gipipe.scene.layers import captured_stderr, open_stage, tf_message
 from gipipe.scene.light_prims import _LightPrims
 from gipipe.scene.meshes import _MeshReader
 from gipipe.scene.model import Material, Scene
-from gipipe.scene.settings import (_conform_policy, _effect_plan, _read_gipipe_attributes,
-                                   _read_settings, _resolution, _stage_settings, _stage_units)
-from gipipe.scene.world import _world_bounds
+from gipipe.scene.settings import (conform_policy, effect_plan, gipipe_attributes, read_settings,
+                                   render_resolution, render_settings_prim, stage_units)
+from gipipe.scene.world import world_bounds
 from gipipe.shot import animates_shadows
 
 
@@ -204,8 +204,8 @@ class _Loader(_MeshReader, _Instancing, _MaterialBinding, _LightPrims):
 
     def _world(self, prim) -> np.ndarray:
         """Checked local-to-world matrix (lights, cameras, instancers)."""
-        xf = _gf_matrix(self.xform_cache.GetLocalToWorldTransform(prim))
-        _check_transform(xf, self.file, str(prim.GetPath()))
+        xf = gf_matrix(self.xform_cache.GetLocalToWorldTransform(prim))
+        check_transform(xf, self.file, str(prim.GetPath()))
         return xf
 
 
@@ -261,10 +261,10 @@ def _run_loader(loader: "_Loader", file: Path) -> None:
     gipipe's own stderr stays one line) and its exceptions turned into one-line errors."""
     diagnostics: list[str] = []
     try:
-        with _captured_stderr(diagnostics):
+        with captured_stderr(diagnostics):
             loader.run()
     except Tf.ErrorException as exc:
-        raise StageError(file, f"usd-core error while reading: {_tf_message(exc)}") from None
+        raise StageError(file, f"usd-core error while reading: {tf_message(exc)}") from None
     for line in diagnostics[:MAX_USD_DIAGNOSTICS]:
         loader.warnings.append(f"usd-core: {line[:300]}")
     if len(diagnostics) > MAX_USD_DIAGNOSTICS:
@@ -313,11 +313,11 @@ def load_stage(path: str | os.PathLike, *, time: float | None = None, camera: st
     if stage.GetRootLayer().HasDefaultPrim() and not stage.GetDefaultPrim():
         warnings.append(f"defaultPrim {stage.GetRootLayer().defaultPrim!r} does not exist (a "
                         "reference to this file without a prim path would fail)")
-    meters_per_unit, up_axis = _stage_units(stage, file, warnings)
+    meters_per_unit, up_axis = stage_units(stage, file, warnings)
 
-    rs = _stage_settings(stage, file)
+    rs = render_settings_prim(stage)
     rs_path = str(rs.GetPath()) if rs is not None else None
-    attributes = _read_gipipe_attributes(rs.GetPrim()) if rs is not None else {}
+    attributes = gipipe_attributes(rs.GetPrim()) if rs is not None else {}
 
     loader = _Loader(stage, file, time, warnings)
     loader.lightmap_uv_primvar = attributes.get("gipipe:bake:uvPrimvar", "st1")
@@ -325,20 +325,20 @@ def load_stage(path: str | os.PathLike, *, time: float | None = None, camera: st
         _run_loader(loader, file)
         if not loader.meshes:
             raise StageError(file, "empty stage: no renderable geometry (Mesh or gprim)")
-        bounds = _world_bounds(loader.meshes)    # `Scene.triangles()` flattens lazily, once
+        bounds = world_bounds(loader.meshes)    # `Scene.triangles()` flattens lazily, once
     except MemoryError as exc:  # a stage too large for this machine: still one line
         raise StageError(file, f"out of memory while loading ({' '.join(str(exc).split())})") \
             from None
     _check_range(bounds, file, "world-space geometry")
     diagonal = float(np.linalg.norm(bounds[1] - bounds[0]))
-    settings = _read_settings(attributes, rs_path, diagonal, file)
+    settings = read_settings(attributes, rs_path, diagonal, file)
 
     _mesh_lights(loader)
     _check_lights(loader.lights, file)
-    plan = _effect_plan(settings, loader.lights, file)
+    plan = effect_plan(settings, loader.lights, file)
 
-    res = _resolution(rs, resolution, file)
-    policy = _conform_policy(rs)
+    res = render_resolution(rs, resolution, file)
+    policy = conform_policy(rs)
 
     if not require_camera and camera is None and not loader.cameras and not (
             rs is not None and rs.GetCameraRel().GetTargets()):

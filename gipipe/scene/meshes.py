@@ -11,11 +11,11 @@ import numpy as np
 from pxr import UsdGeom, UsdLux, UsdShade, Vt
 
 from gipipe.errors import StageError
-from gipipe.scene.geometry import (_cull_zero_area, _expand, _normalise, _primvar,
-                                   _split_by_material, _Topology, fan_triangulate)
+from gipipe.scene.geometry import (Topology, cull_zero_area, expand_primvar, fan_triangulate,
+                                   normalise, read_primvar, split_by_material)
 from gipipe.scene.gprims import tessellate_gprim
 from gipipe.scene.lights import LightInputs, radiometric
-from gipipe.scene.model import Mesh, _per_corner
+from gipipe.scene.model import Mesh, repeat_per_corner
 
 # What a mesh's points may be authored as (point3f[] in the schema; double and half read too).
 POINT_ARRAYS = (Vt.Vec3fArray, Vt.Vec3dArray, Vt.Vec3hArray)
@@ -89,7 +89,7 @@ class _MeshReader:
             return None
         array = np.asarray(points)                  # a view of usd-core's array, no copy
         # The rest of UsdGeom.Mesh.ValidateTopology runs over all meshes at once (`_build_meshes`).
-        normals = _primvar(prim, "normals", t, authored)
+        normals = read_primvar(prim, "normals", t, authored)
         if normals is None and "normals" in authored:
             attr = UsdGeom.Mesh(prim).GetNormalsAttr()
             if attr.HasAuthoredValue():
@@ -125,8 +125,9 @@ class _MeshReader:
             left_handed=token("orientation", "rightHanded") == UsdGeom.Tokens.leftHanded,
             double_sided=bool(token("doubleSided", False)),
             smooth=token("subdivisionScheme", "catmullClark") != UsdGeom.Tokens.none,
-            normals=normals, uv=_primvar(prim, uv_name, t, authored), uv_name=uv_name,
-            uv1=_primvar(prim, self._lightmap_uv_name(), t, authored), light_inputs=light_inputs,
+            normals=normals, uv=read_primvar(prim, uv_name, t, authored), uv_name=uv_name,
+            uv1=read_primvar(prim, self._lightmap_uv_name(), t, authored),
+            light_inputs=light_inputs,
             face_materials=face_materials, subset_paths=subset_paths)
 
     def _face_materials(self, prim, path: str, material: int, face_count: int):
@@ -202,7 +203,7 @@ class _MeshReader:
         corner_points = np.take(fv_points, tri_fv.ravel())
 
         # Zero-area triangles carry no surface: drop them (and count them) before anything else.
-        cross, area2, keep = _cull_zero_area(points, corner_points)
+        cross, area2, keep = cull_zero_area(points, corner_points)
         if not keep.all():
             self.zero_area += int((~keep).sum())
             tri_fv, tri_face, tri_mesh = tri_fv[keep], tri_face[keep], tri_mesh[keep]
@@ -219,7 +220,7 @@ class _MeshReader:
         per_corner = smooth | np.array([r.normals is not None for r in raws])
         # Corner normals only where some mesh needs them (smooth or authored); flat-shaded
         # meshes keep their face normals.
-        normals = _per_corner(face_normals) if per_corner.any() else None
+        normals = repeat_per_corner(face_normals) if per_corner.any() else None
         unit_face = np.ascontiguousarray(unit.T) if per_corner.any() else None  # (T, 3) f64
         if smooth.any():
             fv_face = np.repeat(np.arange(len(counts)), counts)
@@ -228,7 +229,7 @@ class _MeshReader:
             point_n = np.stack([np.bincount(fv_points, weights=face_n[fv_face, c],
                                             minlength=len(points)) for c in range(3)], axis=1)
             corner_smooth = np.repeat(smooth[tri_mesh], 3)
-            smooth_n, bad = _normalise(point_n[corner_points[corner_smooth]],
+            smooth_n, bad = normalise(point_n[corner_points[corner_smooth]],
                                        np.repeat(unit_face, 3, axis=0)[corner_smooth])
             normals[corner_smooth] = smooth_n
             self.bad_normals += bad
@@ -239,11 +240,11 @@ class _MeshReader:
                 continue
             tris = slice(tri_start[r], tri_start[r + 1])
             local_fv = tri_fv[tris].ravel() - fv_off[r]
-            topo = _Topology(int(n_points[r]), int(n_faces[r]), int(n_fv[r]), local_fv,
+            topo = Topology(int(n_points[r]), int(n_faces[r]), int(n_fv[r]), local_fv,
                              tri_face[tris] - face_off[r], raw.indices[local_fv])
             if raw.normals is not None:
-                authored, bad = _normalise(
-                    _expand(*raw.normals, topo, 3, self.file, raw.path, "normals"),
+                authored, bad = normalise(
+                    expand_primvar(*raw.normals, topo, 3, self.file, raw.path, "normals"),
                     np.repeat(unit_face[tris], 3, axis=0))
                 normals[3 * tris.start:3 * tris.stop] = authored
                 self.bad_normals += bad
@@ -253,7 +254,7 @@ class _MeshReader:
         used[corner_points] = True
         point_mesh = np.repeat(np.arange(r_count), n_points)
         all_used = np.bincount(point_mesh[~used], minlength=r_count) == 0
-        # Each mesh's own bounds over its used points (for `_world_bounds`), all at once.
+        # Each mesh's own bounds over its used points (for `world_bounds`), all at once.
         low, high = (points, points) if all_used.all() else (
             np.where(used[:, None], points, np.inf), np.where(used[:, None], points, -np.inf))
         local_bounds = np.stack([np.minimum.reduceat(low, pt_off[:-1]),
@@ -286,7 +287,7 @@ class _MeshReader:
                 used_points=own if all_used[r] else own[used[point_starts[r]:point_starts[r + 1]]],
                 local_bounds=local_bounds[:, r])
             self.meshes[slot] = record if raw.face_materials is None else \
-                _split_by_material(record, raw.face_materials, raw.subset_paths)
+                split_by_material(record, raw.face_materials, raw.subset_paths)
 
     def _check_topology(self, raws, counts, fv_local, face_off, fv_off, n_fv, n_points):
         """What `UsdGeom.Mesh.ValidateTopology` checks, in its words, for every mesh at once:
@@ -312,10 +313,10 @@ class _MeshReader:
     def _lightmap_uv_name(self) -> str:
         return str(getattr(self, "lightmap_uv_primvar", "st1"))
 
-    def _uv(self, pv, topo: _Topology, name: str, path: str):
+    def _uv(self, pv, topo: Topology, name: str, path: str):
         if pv is None:
             return None
-        uv = _expand(*pv, topo, 2, self.file, path, f"primvars:{name}")
+        uv = expand_primvar(*pv, topo, 2, self.file, path, f"primvars:{name}")
         if not np.all(np.isfinite(uv)):
             raise StageError(self.file, f"primvars:{name} contains NaN or Inf", path)
         return uv.astype(np.float32)
@@ -324,7 +325,7 @@ class _MeshReader:
 
 
         positions, normals = tessellate_gprim(prim, self.time, self.file)
-        cross, area2, keep = _cull_zero_area(positions)
+        cross, area2, keep = cull_zero_area(positions)
         if not keep.all():                 # a gprim too thin for its tessellation
             self.zero_area += int((~keep).sum())
             positions = positions.reshape(-1, 3, 3)[keep].reshape(-1, 3)
@@ -334,7 +335,7 @@ class _MeshReader:
             self.warnings.append(f"{prim.GetPath()}: every triangle has zero area; gprim skipped")
             return None
         face = np.repeat((cross / area2).T, 3, axis=0)
-        normals, bad = _normalise(normals, face)
+        normals, bad = normalise(normals, face)
         self.bad_normals += bad
         t = len(positions) // 3
         return Mesh(path=str(prim.GetPath()), points=positions,

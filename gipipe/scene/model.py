@@ -28,7 +28,7 @@ import numpy as np
 from gipipe.scene.camera import Camera
 from gipipe.scene.effects import EffectPlan
 from gipipe.scene.lights import Light
-from gipipe.scene.world import Triangles, _flatten  # noqa: F401  (Triangles: re-exported)
+from gipipe.scene.world import Triangles, flatten_meshes  # noqa: F401  (Triangles: re-exported)
 
 
 @dataclass(frozen=True, eq=False)
@@ -177,7 +177,7 @@ class Mesh:
     def normals(self) -> np.ndarray:
         if self.corner_normals is not None:
             return self.corner_normals
-        return _per_corner(self.face_normals)
+        return repeat_per_corner(self.face_normals)
 
     @property
     def triangle_count(self) -> int:
@@ -249,7 +249,7 @@ class Scene:
     def triangles(self) -> Triangles:
         """World-space geometry of every instance, computed once (see `Triangles`)."""
         if getattr(self, "_triangles", None) is None:
-            self._triangles = _flatten(self.meshes)
+            self._triangles = flatten_meshes(self.meshes)
         return self._triangles
 
     def digest(self) -> str:
@@ -320,7 +320,7 @@ def _digest_update(h, value) -> None:
                         "_digest_update about it (or add the field to DIGEST_SKIPS)")
 
 
-def _per_corner(values: np.ndarray) -> np.ndarray:
+def repeat_per_corner(values: np.ndarray) -> np.ndarray:
     """(T, c) per-triangle values -> (3T, c), each repeated for the triangle's three corners
     (filled per component: twice as fast as np.repeat)."""
     out = np.empty((len(values), 3, values.shape[1]), values.dtype)

@@ -22,7 +22,7 @@ DEFAULT_RESOLUTION = (512, 512)
 MAX_RESOLUTION = 16384  # per side; larger requests are refused, not allocated
 
 
-def _stage_units(stage, file: Path, warnings: list[str]) -> tuple[float, str]:
+def stage_units(stage, file: Path, warnings: list[str]) -> tuple[float, str]:
     """(metersPerUnit, upAxis) of the stage, with USD's fallbacks (0.01, Y) and a warning for
     each that is not authored; an upAxis other than Y or Z is read as Y."""
     if stage.HasAuthoredMetadata("metersPerUnit"):
@@ -43,7 +43,7 @@ def _stage_units(stage, file: Path, warnings: list[str]) -> tuple[float, str]:
     return meters_per_unit, up_axis
 
 
-def _stage_settings(stage, file: Path):
+def render_settings_prim(stage):
     """The RenderSettings prim gipipe reads (stage metadata first, else the only one)."""
 
     settings = UsdRender.Settings.GetStageRenderSettings(stage)
@@ -55,7 +55,9 @@ def _stage_settings(stage, file: Path):
     return UsdRender.Settings(sorted(found, key=lambda p: str(p.GetPath()))[0])
 
 
-def _read_gipipe_attributes(prim) -> dict:
+def gipipe_attributes(prim) -> dict:
+    """{name: value} of every authored ``gipipe:*`` attribute of ``prim`` (the RenderSettings
+    prim): what `read_settings` and the backends' stage settings read."""
     out = {}
     for attr in prim.GetAttributes():
         name = attr.GetName()
@@ -67,7 +69,7 @@ def _read_gipipe_attributes(prim) -> dict:
     return out
 
 
-def _read_settings(attributes: dict, rs_path: str | None, diagonal: float,
+def read_settings(attributes: dict, rs_path: str | None, diagonal: float,
                    file: Path) -> StageSettings:
     """`StageSettings` with the AO radius: ``gipipe:ao:radius`` when authored (positive and
     finite, else a one-line error), else DEFAULT_AO_RADIUS_FRACTION of the scene's diagonal."""
@@ -85,7 +87,7 @@ def _read_settings(attributes: dict, rs_path: str | None, diagonal: float,
     return StageSettings(rs_path, attributes, ao_radius, radius_value is not None)
 
 
-def _effect_plan(settings: StageSettings, lights: list, file: Path) -> EffectPlan:
+def effect_plan(settings: StageSettings, lights: list, file: Path) -> EffectPlan:
     """The effects to simulate: ``gipipe:effects`` when authored, else inferred from the lights
     (`gipipe.scene.effects.infer_effects`)."""
     attributes = settings.attributes
@@ -100,7 +102,7 @@ def _effect_plan(settings: StageSettings, lights: list, file: Path) -> EffectPla
         l.type == "mesh" for l in lights), ao_radius_authored=settings.ao_radius_authored)
 
 
-def _resolution(rs, resolution, file: Path) -> tuple[int, int]:
+def render_resolution(rs, resolution, file: Path) -> tuple[int, int]:
     """Flag > RenderSettings ``resolution`` > 512x512 (an explicit request wins)."""
     if resolution is None and rs is not None and rs.GetResolutionAttr().HasAuthoredValue():
         resolution = tuple(rs.GetResolutionAttr().Get())
@@ -112,7 +114,7 @@ def _resolution(rs, resolution, file: Path) -> tuple[int, int]:
     return w, h
 
 
-def _conform_policy(rs) -> str:
+def conform_policy(rs) -> str:
     """The RenderSettings ``aspectRatioConformPolicy`` when it is one gipipe knows, else
     expandAperture (USD's fallback)."""
     policy = "expandAperture"

@@ -61,7 +61,7 @@ def _runs(indices: np.ndarray) -> list[tuple[int, int]]:
 
 
 
-# Values per batched matmul in `_flatten` / `_world_bounds`: 2 MiB of float64 keeps the
+# Values per batched matmul in `flatten_meshes` / `world_bounds`: 2 MiB of float64 keeps the
 # temporaries in cache (measured on the 1M-triangle benchmark: 1 << 22 was 1.6x slower).
 BATCH_VALUES = 1 << 18
 
@@ -72,7 +72,7 @@ def _batches(group: np.ndarray, per_mesh: int) -> list[np.ndarray]:
     return [group[i:i + step] for i in range(0, len(group), step)]
 
 
-def _flatten(meshes: list[Mesh]) -> Triangles:
+def flatten_meshes(meshes: list[Mesh]) -> Triangles:
     """World-space `Triangles` of every instance.
 
     Meshes of one shape (triangle count, point count, instance count, UV sets) are stacked and
@@ -155,7 +155,7 @@ def _flatten(meshes: list[Mesh]) -> Triangles:
                      per_mesh([m.double_sided for m in meshes], bool))
 
 
-def _world_bounds(meshes: list[Mesh]) -> np.ndarray:
+def world_bounds(meshes: list[Mesh]) -> np.ndarray:
     """(2, 3) world min / max of every instance's points, without flattening the triangles.
 
     An instance whose transform only scales and translates (a diagonal 3x3, the common case)

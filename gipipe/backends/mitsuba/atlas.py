@@ -511,7 +511,8 @@ def seam_edges(scene, atlas: LightmapAtlas) -> SeamEdges:
         if len(np.unique(ids)) == len(ids):      # not welded (gprims): weld by position
             _, ids = _weld(mesh.positions)
         corners = np.arange(3 * s, 3 * e).reshape(-1, 3)
-        # _flatten swaps corners 1 and 2 under a mirroring transform: follow the world order.
+        # flatten_meshes swaps corners 1 and 2 under a mirroring transform: follow the world
+        # order.
         if np.linalg.det(mesh.transforms[tri.instance[s]][:3, :3]) < 0:
             ids = ids.reshape(-1, 3)[:, [0, 2, 1]].reshape(-1)
         pid = ids.reshape(-1, 3)

@@ -65,7 +65,7 @@ from gipipe.io.atomic import atomic_path
 from gipipe.io.outputs import safe_name
 from gipipe.jobs import job_key
 from gipipe.scene.lights import _SH_BAND_SCALE, _sh9
-from gipipe.scene.world import _world_bounds
+from gipipe.scene.world import world_bounds
 from gipipe.shot import dynamic_prims
 
 PROBES_VERSION = 1          # bump when a change alters baked values (invalidates caches)
@@ -172,7 +172,7 @@ def static_scene(scene):
     if not meshes:      # nothing static: the grid still covers the stage, and bakes its lights
         bounds = scene.bounds
     else:
-        bounds = _world_bounds(meshes)
+        bounds = world_bounds(meshes)
     lights = [l if l.mesh_index is None else dataclasses.replace(l, mesh_index=index_map[
         l.mesh_index]) for l in scene.lights
         if l.mesh_index is None or l.mesh_index in index_map]
