@@ -5,7 +5,6 @@ from __future__ import annotations
 import logging
 import math
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from pxr import UsdGeom
 
@@ -13,15 +12,15 @@ from gipipe.scene.camera import Camera, aperture_window, camera_frame, conform_w
 from gipipe.errors import StageError
 from gipipe.scene.geometry import check_transform, gf_matrix
 
-if TYPE_CHECKING:
-    from gipipe.scene.loader import _Loader
 
+def choose_camera(stage, cameras: list, rs, camera: str | None, file: Path):
+    """The camera prim to render from: ``camera`` (the --camera flag) when given, else the
+    RenderSettings prim ``rs``'s camera, else the stage's only camera (``cameras``: every
+    UsdGeom.Camera the traversal met); anything else is a one-line `StageError`."""
 
-def _choose_camera(loader: _Loader, rs, camera: str | None, file: Path):
-
-    names = sorted(str(p.GetPath()) for p in loader.cameras)
+    names = sorted(str(p.GetPath()) for p in cameras)
     if camera:
-        prim = loader.stage.GetPrimAtPath(camera)
+        prim = stage.GetPrimAtPath(camera)
         if not prim or not prim.IsA(UsdGeom.Camera):
             raise StageError(file, f"--camera {camera} is not a camera; cameras: "
                                    f"{', '.join(names) or 'none'}")
@@ -29,14 +28,14 @@ def _choose_camera(loader: _Loader, rs, camera: str | None, file: Path):
     if rs is not None:
         targets = rs.GetCameraRel().GetTargets()
         if targets:
-            prim = loader.stage.GetPrimAtPath(targets[0])
+            prim = stage.GetPrimAtPath(targets[0])
             if not prim or not prim.IsA(UsdGeom.Camera):
                 raise StageError(file, f"RenderSettings camera {targets[0]} is not a camera",
                                  str(rs.GetPath()))
             return prim
-    if len(loader.cameras) == 1:
-        return loader.cameras[0]
-    if not loader.cameras:
+    if len(cameras) == 1:
+        return cameras[0]
+    if not cameras:
         raise StageError(file, "no usable camera: the stage has no UsdGeom.Camera "
                                "(add one, or author a RenderSettings camera)")
     raise StageError(file, f"several cameras and none chosen; pass --camera with one of: "
@@ -46,10 +45,13 @@ def _choose_camera(loader: _Loader, rs, camera: str | None, file: Path):
 _log = logging.getLogger("gipipe")
 
 
-def _make_camera(loader: _Loader, prim, resolution, policy: str, file: Path) -> Camera:
+def make_camera(prim, time, resolution, policy: str, file: Path, warnings: list[str]) -> Camera:
+    """The `Camera` record of a UsdGeom.Camera prim at ``time`` (a Usd.TimeCode), its window
+    conformed to ``resolution`` (w, h) by ``policy``; what of its transform is not rendered is
+    appended to ``warnings``. Bad parameters are a one-line `StageError`."""
 
     path = str(prim.GetPath())
-    gf = UsdGeom.Camera(prim).GetCamera(loader.time)
+    gf = UsdGeom.Camera(prim).GetCamera(time)
     to_world = gf_matrix(gf.transform)
     check_transform(to_world, file, path)
     projection = "orthographic" if gf.projection == gf.Orthographic else "perspective"
@@ -72,7 +74,7 @@ def _make_camera(loader: _Loader, prim, resolution, policy: str, file: Path) -> 
     # (usd-core's GfFrustum); `camera_frame` says what else of the matrix is not rendered.
     dropped = camera_frame(to_world)[1]
     if dropped:
-        loader.warnings.append(f"{path}: {dropped}")
+        warnings.append(f"{path}: {dropped}")
         _log.warning("%s:%s: %s", file, path, dropped)
     return Camera(path, projection, to_world, window, float(near), float(far),
                   (int(resolution[0]), int(resolution[1])), float(gf.focalLength))

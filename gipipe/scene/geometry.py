@@ -29,6 +29,14 @@ def check_transform(xf: np.ndarray, file, prim) -> None:
         raise StageError(file, "transform is singular (a zero scale collapses the geometry)", prim)
 
 
+def world_matrix(xform_cache, prim, file) -> np.ndarray:
+    """The checked (4, 4) local-to-world matrix of ``prim`` from a UsdGeom.XformCache (lights,
+    cameras, instancers): a one-line `StageError` when it is not finite or singular."""
+    xf = gf_matrix(xform_cache.GetLocalToWorldTransform(prim))
+    check_transform(xf, file, str(prim.GetPath()))
+    return xf
+
+
 def check_transforms(transforms: np.ndarray, prims: list[str], file) -> None:
     """`check_transform` for (K, 4, 4) matrices at once; the error names the first bad prim.
 

@@ -9,7 +9,7 @@ import numpy as np
 from pxr import Sdf, Usd, UsdGeom, UsdLux, Vt
 
 from gipipe.errors import StageError
-from gipipe.scene.geometry import GPRIM_TYPES, check_transforms, gf_matrix
+from gipipe.scene.geometry import GPRIM_TYPES, check_transforms, gf_matrix, world_matrix
 from gipipe.scene.model import Mesh
 
 MATERIAL_BINDING = "material:binding"   # prefix of direct and collection binding properties
@@ -195,7 +195,7 @@ class _Instancing:
             raise StageError(self.file, "instance transforms could not be computed (positions, "
                                         "orientations or scales of the wrong length)", path)
         inst = np.array(xforms, dtype=np.float64).reshape(-1, 4, 4).transpose(0, 2, 1)
-        instancer_world = self._world(prim)
+        instancer_world = world_matrix(self.xform_cache, prim, self.file)
         predicate = Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)
         for p_index, target in enumerate(targets):
             proto = self.stage.GetPrimAtPath(target)

@@ -19,11 +19,11 @@ from gipipe.errors import StageError
 from gipipe.scene.lights import Light
 from gipipe.scene.materialx import translation_notes
 from gipipe.scene.bound_materials import _MaterialBinding
-from gipipe.scene.cameras import _choose_camera, _make_camera
-from gipipe.scene.geometry import GPRIM_TYPES, check_transform, gf_matrix
+from gipipe.scene.cameras import choose_camera, make_camera
+from gipipe.scene.geometry import GPRIM_TYPES
 from gipipe.scene.instancing import _Instancing
 from gipipe.scene.layers import captured_stderr, open_stage, tf_message
-from gipipe.scene.light_prims import _LightPrims
+from gipipe.scene.light_prims import read_light
 from gipipe.scene.meshes import _MeshReader
 from gipipe.scene.model import Material, Scene
 from gipipe.scene.settings import (conform_policy, effect_plan, gipipe_attributes, read_settings,
@@ -58,7 +58,7 @@ def _classify(prim, type_name: str) -> tuple[str, bool]:
     return "other", imageable
 
 
-class _Loader(_MeshReader, _Instancing, _MaterialBinding, _LightPrims):
+class _Loader(_MeshReader, _Instancing, _MaterialBinding):
     """One pass over a composed stage. Kept as a class so the per-stage caches live together.
 
     Per prim it only reads what usd-core returns (arrays, a few tokens), and only what is
@@ -202,11 +202,10 @@ class _Loader(_MeshReader, _Instancing, _MaterialBinding, _LightPrims):
             self._light(prim)
         return names
 
-    def _world(self, prim) -> np.ndarray:
-        """Checked local-to-world matrix (lights, cameras, instancers)."""
-        xf = gf_matrix(self.xform_cache.GetLocalToWorldTransform(prim))
-        check_transform(xf, self.file, str(prim.GetPath()))
-        return xf
+    def _light(self, prim) -> None:
+        light = read_light(prim, self.xform_cache, self.time, self.file, self.warnings)
+        if light is not None:
+            self.lights.append(light)
 
 
 def _dependencies(stage) -> tuple[str, ...]:
@@ -346,8 +345,8 @@ def load_stage(path: str | os.PathLike, *, time: float | None = None, camera: st
         warnings.append("no camera: the stage can be inspected but not rendered (add a "
                         "UsdGeom.Camera, or point a RenderSettings camera at one)")
     else:
-        cam_prim = _choose_camera(loader, rs, camera, file)
-        cam = _make_camera(loader, cam_prim, res, policy, file)
+        cam_prim = choose_camera(stage, loader.cameras, rs, camera, file)
+        cam = make_camera(cam_prim, loader.time, res, policy, file, warnings)
         _check_range(cam.camera_to_world[:3, 3], file, "the camera position", cam.path)
 
     scene = Scene(path=file, name=file.stem, meshes=loader.meshes, materials=loader.materials,

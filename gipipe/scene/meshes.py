@@ -14,6 +14,7 @@ from gipipe.errors import StageError
 from gipipe.scene.geometry import (Topology, cull_zero_area, expand_primvar, fan_triangulate,
                                    normalise, read_primvar, split_by_material)
 from gipipe.scene.gprims import tessellate_gprim
+from gipipe.scene.light_prims import read_light_inputs
 from gipipe.scene.lights import LightInputs, radiometric
 from gipipe.scene.model import Mesh, repeat_per_corner
 
@@ -106,7 +107,7 @@ class _MeshReader:
                                             []).append(path)
         if not NOT_LIGHT_SCHEMAS.issuperset(schemas) and (
                 prim.HasAPI(UsdLux.MeshLightAPI) or prim.HasAPI(UsdLux.LightAPI)):
-            light_inputs = self._light_inputs(prim)
+            light_inputs = read_light_inputs(prim, self.time, self.file)
 
         def token(name, fallback):
             return prim.GetAttribute(name).Get(*at) if name in authored else fallback
