@@ -9,28 +9,39 @@ from gipipe.scene.materials import apply_primvar_inputs, read_preview_surface
 from gipipe.scene.model import Material
 
 
-class _MaterialBinding:
-    """`_Loader`'s material methods (state: see `_Loader.__init__`)."""
+class MaterialBindings:
+    """The materials of one load, each read once, and the index a prim's binding resolves to.
 
-    def _bound_material(self, prim, material=None) -> int:
+    The loader owns one; its mesh and instancing readers ask it for material indices
+    (`bound_material`, `material_of`) and for the UV primvar a material's textures read
+    (`uv_primvar`). ``materials`` grows as bindings are resolved and becomes `Scene.materials`.
+    """
+
+    def __init__(self, time, file, warnings: list[str]):
+        self.time, self.file, self.warnings = time, file, warnings
+        self.materials: list[Material] = []
+        self._index: dict[str, int] = {}       # material path, or its variant's key -> index
+        self._uv_names: dict[int, str] = {}    # material index -> primvar its textures read
+
+    def bound_material(self, prim, material=None) -> int:
         """Index into ``materials`` of the prim's bound material (``material`` when the caller
         already computed the binding), else of its displayColor fallback."""
-        index, varying = self._material_of(prim, material)
+        index, varying = self.material_of(prim, material)
         if varying:
             self.warnings.append(f"{prim.GetPath()}: varying displayColor averaged")
         return index
 
-    def _material_of(self, prim, material=None) -> tuple[int, bool]:
-        """(`_bound_material`'s index, whether a varying displayColor was averaged)."""
+    def material_of(self, prim, material=None) -> tuple[int, bool]:
+        """(`bound_material`'s index, whether a varying displayColor was averaged)."""
 
         if material is None:
             material, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()
         if material:
             key = str(material.GetPath())
-            if key not in self.material_index:
-                self.material_index[key] = len(self.materials)
+            if key not in self._index:
+                self._index[key] = len(self.materials)
                 self.materials.append(self._read_material(material))
-            index = self.material_index[key]
+            index = self._index[key]
             if self.materials[index].primvar_inputs:
                 index = self._with_primvars(prim, index)
             return index, False
@@ -47,10 +58,10 @@ class _MaterialBinding:
                 color = data.mean(axis=0)
                 varying = bool(len(data) > 1 and np.ptp(data, axis=0).max() > 1e-6)
         key = "displayColor:" + ",".join(f"{c:.6g}" for c in color)
-        if key not in self.material_index:
-            self.material_index[key] = len(self.materials)
+        if key not in self._index:
+            self._index[key] = len(self.materials)
             self.materials.append(Material(path=key, diffuse=np.clip(color, 0, None)))
-        return self.material_index[key], varying
+        return self._index[key], varying
 
     def _with_primvars(self, prim, index: int) -> int:
         """Index of the material ``index`` with its UsdPrimvarReader inputs read on ``prim``
@@ -80,12 +91,12 @@ class _MaterialBinding:
             values[input_name] = data.mean(axis=0)
         key = base.path + "|" + ";".join(f"{k}=" + ",".join(f"{x:.6g}" for x in np.ravel(v))
                                          for k, v in sorted(values.items()))
-        if key not in self.material_index:
-            self.material_index[key] = len(self.materials)
+        if key not in self._index:
+            self._index[key] = len(self.materials)
             self.materials.append(apply_primvar_inputs(base, values))
-        return self.material_index[key]
+        return self._index[key]
 
-    def _texture_uv_name(self, material: int) -> str:
+    def uv_primvar(self, material: int) -> str:
         """The primvar the textures of material ``material`` read their coordinates from: the
         ``varname`` of the UsdPrimvarReader_float2 feeding their ``st`` (`Texture.uv_primvar`),
         "st" for a material without textures. A mesh has one UV set (`Mesh.uv`), so when the

@@ -125,7 +125,8 @@ class _Instancing:
             for j, relative in enumerate(plan.relative_paths):
                 proxy = self.stage.GetPrimAtPath(path + relative)
                 # in traversal order, like one proxy at a time (same warning order)
-                plan.materials.append(self._material_of(proxy, bound[plan.binding_start + j]))
+                plan.materials.append(self.bindings.material_of(proxy,
+                                                                bound[plan.binding_start + j]))
                 matrix, resets = self.xform_cache.ComputeRelativeTransform(proxy, prim)
                 relatives.append(None if resets else matrix)
             plan.relatives = None if None in relatives else relatives
@@ -212,7 +213,7 @@ class _Instancing:
                 if not (is_mesh or child.GetTypeName() in GPRIM_TYPES):
                     continue
                 own = gf_matrix(self.xform_cache.ComputeRelativeTransform(child, proto)[0])
-                material = self._bound_material(child)
+                material = self.bindings.bound_material(child)
                 mesh = (self._read_mesh(child, material) if is_mesh
                         else self._gprim_mesh(child, material))
                 if mesh is None:

@@ -18,7 +18,7 @@ from pxr import Tf, Usd, UsdGeom, UsdLux, UsdShade
 from gipipe.errors import StageError
 from gipipe.scene.lights import Light
 from gipipe.scene.materialx import translation_notes
-from gipipe.scene.bound_materials import _MaterialBinding
+from gipipe.scene.bound_materials import MaterialBindings
 from gipipe.scene.cameras import choose_camera, make_camera
 from gipipe.scene.geometry import GPRIM_TYPES
 from gipipe.scene.instancing import _Instancing
@@ -58,7 +58,7 @@ def _classify(prim, type_name: str) -> tuple[str, bool]:
     return "other", imageable
 
 
-class _Loader(_MeshReader, _Instancing, _MaterialBinding):
+class _Loader(_MeshReader, _Instancing):
     """One pass over a composed stage. Kept as a class so the per-stage caches live together.
 
     Per prim it only reads what usd-core returns (arrays, a few tokens), and only what is
@@ -80,10 +80,9 @@ class _Loader(_MeshReader, _Instancing, _MaterialBinding):
         self._at = () if time is None else (self.time,)
         self.xform_cache = UsdGeom.XformCache(self.time)
         self.meshes: list = []                 # Mesh, or _RawMesh until `_build_meshes`
-        self.materials: list[Material] = []
+        self.bindings = MaterialBindings(self.time, file, warnings)
+        self.materials: list[Material] = self.bindings.materials   # the same list, grown by it
         self.unread_features: dict[str, list[str]] = {}   # feature -> mesh paths (one warning)
-        self.material_index: dict[str, int] = {}
-        self._uv_names: dict[int, str] = {}    # material index -> primvar its textures read
         self.lights: list[Light] = []
         self.cameras: list = []
         self.shared: dict[tuple, int] = {}     # (prototype mesh path, material) -> mesh index
@@ -120,7 +119,7 @@ class _Loader(_MeshReader, _Instancing, _MaterialBinding):
                 self._instance_meshes(prim, extra, bound)
             else:
                 binding, names, proxy = extra
-                material = self._bound_material(prim, bound[binding])
+                material = self.bindings.bound_material(prim, bound[binding])
                 if kind == "mesh":
                     self._mesh(prim, material, names, proxy)
                 else:

@@ -46,7 +46,7 @@ class _RawMesh:
     face_materials: np.ndarray | None = None
     # GeomSubset path of each material index that ``face_materials`` holds (the piece's name).
     subset_paths: dict | None = None
-    uv_name: str = "st"         # the primvar ``uv`` was read from (`_texture_uv_name`)
+    uv_name: str = "st"         # the primvar ``uv`` was read from (`MaterialBindings.uv_primvar`)
 
 
 class _MeshReader:
@@ -113,10 +113,10 @@ class _MeshReader:
             return prim.GetAttribute(name).Get(*at) if name in authored else fallback
 
         face_materials, subset_paths = self._face_materials(prim, path, material, len(counts))
-        uv_name = self._texture_uv_name(material)
+        uv_name = self.bindings.uv_primvar(material)
         if face_materials is not None:
-            others = sorted({self._texture_uv_name(m) for m in np.unique(face_materials).tolist()}
-                            - {uv_name})
+            others = sorted({self.bindings.uv_primvar(m)
+                             for m in np.unique(face_materials).tolist()} - {uv_name})
             if others:
                 self.warnings.append(f"{path}: GeomSubset materials' textures read "
                                      f"{', '.join('primvars:' + o for o in others)}; every face "
@@ -157,7 +157,7 @@ class _MeshReader:
                 raise StageError(self.file, f"GeomSubset face index {int(outside[0])} is outside "
                                             f"the mesh's {face_count} faces", sub_path)
             bound, _ = UsdShade.MaterialBindingAPI(subset.GetPrim()).ComputeBoundMaterial()
-            index = self._bound_material(subset.GetPrim(), bound) if bound else material
+            index = self.bindings.bound_material(subset.GetPrim(), bound) if bound else material
             faces[indices] = index
             names.setdefault(index, sub_path)
         if np.all(faces == material):
