@@ -1,5 +1,6 @@
 """Instancing: instanceable prims (a prototype read once, one transform per instance proxy) and
-PointInstancers; `_finish_instances` attaches every instance's transform to its mesh."""
+PointInstancers, and the loader's mesh table they share with plain meshes; `finish_instances`
+attaches every instance's transform to its mesh."""
 from __future__ import annotations
 
 import dataclasses
@@ -34,10 +35,32 @@ class _PrototypePlan:
     relatives: list | None = None
 
 
-class _Instancing:
-    """`_Loader`'s instancing methods (state: see `_Loader.__init__`)."""
+class Instancing:
+    """The loader's base class: its mesh table and the reading of instances into it.
 
-    def _instance(self, prim, names):
+    The table: ``meshes`` (a `Mesh`, a `_RawMesh` until `MeshReader.build_meshes`, or None when
+    skipped), ``shared`` (the geometry key each mesh was read for) and ``pending_instances``
+    (each mesh's instance transforms until `finish_instances`). `add_instance` adds one
+    instance of a geometry, reading it the first time; `read_instance`,
+    `read_instance_meshes` and `read_point_instancer` read instanceable prims and
+    PointInstancers.
+
+    The subclass (`gipipe.scene.loader`'s traversal) provides the stage and what it reads at
+    (``stage``, ``file``, ``time``, ``warnings``, ``xform_cache``), its readers (``bindings``:
+    `MaterialBindings`, ``mesh_reader``: `MeshReader`) and its traversal: ``visit``, ``kind``,
+    ``hidden``, the ``work`` queue and the ``binding_prims`` batch.
+    """
+
+    def __init__(self):
+        self.meshes: list = []                 # Mesh, or _RawMesh until build_meshes
+        self.shared: dict[tuple, int] = {}     # (prototype mesh path, material) -> mesh index
+        # mesh index -> ([world matrix, ...], [instance path, ...]); a world matrix is a
+        # Gf.Matrix4d (converted in one batch by `finish_instances`) or a numpy (4, 4).
+        self.pending_instances: dict[int, tuple[list, list]] = {}
+        self._plans: dict = {}                 # prototype path -> _PrototypePlan or None
+        self._bindings_above: dict = {}        # prim path -> it or an ancestor binds a material
+
+    def read_instance(self, prim, names):
         """An instanceable prim: its proxies, the same as traversing them one by one.
 
         Fast path: a prototype of plain meshes (no lights, cameras, gprims, instancers or
@@ -54,13 +77,13 @@ class _Instancing:
                 Usd.PrimDefaultPredicate)))
             next(proxies)                       # the instance prim itself: visited already
             for proxy in proxies:
-                self._visit(proxy, proxies, proxy=True)
+                self.visit(proxy, proxies, proxy=True)
             return
         if plan.materials is None and plan.binding_start < 0:
-            plan.binding_start = len(self._binding_prims)   # bound through this instance
-            self._binding_prims.extend(self.stage.GetPrimAtPath(path + relative)
+            plan.binding_start = len(self.binding_prims)    # bound through this instance
+            self.binding_prims.extend(self.stage.GetPrimAtPath(path + relative)
                                        for relative in plan.relative_paths)
-        self._work.append(("instance", prim, plan))
+        self.work.append(("instance", prim, plan))
 
     def _prototype_plan(self, prototype) -> _PrototypePlan | None:
         """The visible meshes of a prototype, or None when it needs the general path."""
@@ -73,8 +96,8 @@ class _Instancing:
         next(it)                                # the root stands for the instance prim
         plan = _PrototypePlan(relative, sources)
         for prim in it:
-            kind, imageable = self._kind(prim)
-            if imageable and self._hidden(prim, prim.GetAuthoredPropertyNames()):
+            kind, imageable = self.kind(prim)
+            if imageable and self.hidden(prim, prim.GetAuthoredPropertyNames()):
                 it.PruneChildren()
                 continue
             if prim.IsInstance() or kind not in ("mesh", "other") or (
@@ -111,8 +134,8 @@ class _Instancing:
             self._bindings_above[path] = found
         return found
 
-    def _instance_meshes(self, prim, plan: _PrototypePlan, bound):
-        """One fast-path instance (see `_instance`): each prototype mesh's proxy.
+    def read_instance_meshes(self, prim, plan: _PrototypePlan, bound):
+        """One fast-path instance (see `read_instance`): each prototype mesh's proxy.
 
         The first instance of a prototype resolves the meshes' materials and their transforms
         relative to the instance; every later one costs one world transform (the instance's)
@@ -142,19 +165,19 @@ class _Instancing:
                 world = self.xform_cache.GetLocalToWorldTransform(
                     self.stage.GetPrimAtPath(proxy_path))
             index = self.shared.get((source, material))
-            if index is not None:               # `_add_instance`, inlined for the common case
+            if index is not None:               # `add_instance`, inlined for the common case
                 worlds, paths = self.pending_instances[index]
                 worlds.append(world)
                 paths.append(proxy_path)
                 continue
-            self._add_instance((source, material), proxy_path, world,
-                               lambda: self._read_mesh(self.stage.GetPrimAtPath(proxy_path),
-                                                       material, proxy_path))
+            self.add_instance((source, material), proxy_path, world,
+                              lambda: self.mesh_reader.read_mesh(
+                                  self.stage.GetPrimAtPath(proxy_path), material, proxy_path))
 
-    def _add_instance(self, key, path: str, world, make):
+    def add_instance(self, key, path: str, world, make):
         """Add one instance of the geometry ``key``, reading it with ``make()`` the first time.
 
-        world: Gf.Matrix4d (checked and converted with all others in `_finish_instances`).
+        world: Gf.Matrix4d (checked and converted with all others in `finish_instances`).
         """
         index = self.shared.get(key)
         if index is not None:
@@ -169,7 +192,7 @@ class _Instancing:
         self.pending_instances[len(self.meshes)] = ([world], [path])
         self.meshes.append(geometry)
 
-    def _point_instancer(self, prim):
+    def read_point_instancer(self, prim):
         """Each prototype's meshes, instanced by the instancer's per-instance transforms."""
 
         path = str(prim.GetPath())
@@ -214,8 +237,8 @@ class _Instancing:
                     continue
                 own = gf_matrix(self.xform_cache.ComputeRelativeTransform(child, proto)[0])
                 material = self.bindings.bound_material(child)
-                mesh = (self._read_mesh(child, material) if is_mesh
-                        else self._gprim_mesh(child, material))
+                mesh = (self.mesh_reader.read_mesh(child, material) if is_mesh
+                        else self.mesh_reader.gprim_mesh(child, material))
                 if mesh is None:
                     continue
                 index = len(self.meshes)
@@ -224,7 +247,7 @@ class _Instancing:
                 self.pending_instances[index] = (
                     list(worlds), [f"{path}[{i}]{child.GetPath()}" for i in range(len(worlds))])
 
-    def _finish_instances(self):
+    def finish_instances(self):
         """Attach the instance transforms (converted and checked in one batch), making the
         `Mesh` records and dropping skipped meshes."""
         live = [i for i, m in enumerate(self.meshes) if m is not None]

@@ -1,10 +1,12 @@
 """USD stage -> `Scene` (the model: `gipipe.scene.model`; docs/scene-model.md).
 
 `load_stage` opens the stage (`gipipe.scene.layers`), reads its units and settings
-(`gipipe.scene.settings`), runs one `_Loader` traversal over the composed stage (meshes,
-instancing, materials and lights: the `_Loader` mixins in `gipipe.scene.meshes`,
-`.instancing`, `.bound_materials` and `.light_prims`), then chooses the camera
-(`gipipe.scene.cameras`).
+(`gipipe.scene.settings`), runs one `_Loader` traversal over the composed stage, then chooses the
+camera (`gipipe.scene.cameras`). The traversal holds the readers it hands each prim to: a
+`MeshReader` (`gipipe.scene.meshes`), the `MaterialBindings` (`gipipe.scene.bound_materials`)
+and `read_light` (`gipipe.scene.light_prims`); its base class `Instancing`
+(`gipipe.scene.instancing`) keeps the mesh table and reads instanceable prims and
+PointInstancers into it.
 """
 from __future__ import annotations
 
@@ -21,10 +23,10 @@ from gipipe.scene.materialx import translation_notes
 from gipipe.scene.bound_materials import MaterialBindings
 from gipipe.scene.cameras import choose_camera, make_camera
 from gipipe.scene.geometry import GPRIM_TYPES
-from gipipe.scene.instancing import _Instancing
+from gipipe.scene.instancing import Instancing
 from gipipe.scene.layers import captured_stderr, open_stage, tf_message
 from gipipe.scene.light_prims import read_light
-from gipipe.scene.meshes import _MeshReader
+from gipipe.scene.meshes import MeshReader
 from gipipe.scene.model import Material, Scene
 from gipipe.scene.settings import (conform_policy, effect_plan, gipipe_attributes, read_settings,
                                    render_resolution, render_settings_prim, stage_units)
@@ -58,47 +60,40 @@ def _classify(prim, type_name: str) -> tuple[str, bool]:
     return "other", imageable
 
 
-class _Loader(_MeshReader, _Instancing):
+class _Loader(Instancing):
     """One pass over a composed stage. Kept as a class so the per-stage caches live together.
 
     Per prim it only reads what usd-core returns (arrays, a few tokens), and only what is
     authored: one ``GetAuthoredPropertyNames`` call says which of visibility, purpose,
     orientation, doubleSided, subdivisionScheme and the primvars need reading at all (the rest
     keep their schema fallbacks). Material bindings are resolved in one ``ComputeBoundMaterials``
-    batch. Instances of a prototype are read once: the prototype's meshes are listed once and
-    each instance only adds its proxies' world transforms (see `_instance`). The numeric work
-    (triangulation, zero-area culling, normals, primvar expansion, transform checks) runs once
-    over all meshes concatenated, in `_build_meshes` and `_finish_instances`.
+    batch (`MaterialBindings`). Instances of a prototype are read once: the prototype's meshes
+    are listed once and each instance only adds its proxies' world transforms (the
+    `Instancing` base class: `read_instance`). The numeric work (triangulation, zero-area
+    culling, normals, primvar expansion, transform checks) runs once over all meshes
+    concatenated, in `MeshReader.build_meshes` and `finish_instances`.
     """
 
-    def __init__(self, stage, file: Path, time, warnings: list[str]):
+    def __init__(self, stage, file: Path, time, warnings: list[str], lightmap_uv_primvar: str):
 
+        super().__init__()                     # the mesh table and the prototype caches
         self.stage, self.file, self.warnings = stage, file, warnings
         self.time = Usd.TimeCode.Default() if time is None else Usd.TimeCode(time)
         # Arguments for attribute.Get: none for the default time, which saves usd-core's Python
-        # binding a TimeCode conversion per call (a few us per mesh).
+        # binding a TimeCode conversion per call (a few us per prim).
         self._at = () if time is None else (self.time,)
         self.xform_cache = UsdGeom.XformCache(self.time)
-        self.meshes: list = []                 # Mesh, or _RawMesh until `_build_meshes`
         self.bindings = MaterialBindings(self.time, file, warnings)
         self.materials: list[Material] = self.bindings.materials   # the same list, grown by it
-        self.unread_features: dict[str, list[str]] = {}   # feature -> mesh paths (one warning)
+        self.mesh_reader = MeshReader(self.time, file, warnings, self.bindings,
+                                      lightmap_uv_primvar)
         self.lights: list[Light] = []
         self.cameras: list = []
-        self.shared: dict[tuple, int] = {}     # (prototype mesh path, material) -> mesh index
-        # mesh index -> ([world matrix, ...], [instance path, ...]); a world matrix is a
-        # Gf.Matrix4d (converted in one batch by `_finish_instances`) or a numpy (4, 4).
-        self.pending_instances: dict[int, tuple[list, list]] = {}
-        self.zero_area = 0
-        self.bad_normals = 0
         self.unsupported: dict[str, int] = {}
-        self.subdivided = 0
-        self.empty_meshes: list[str] = []      # paths, reported as one counted warning
         self._kinds: dict[str, tuple[str, bool]] = {}   # type name -> (kind, imageable)
-        self._work: list[tuple] = []           # (kind, prim or path, extra) in traversal order
-        self._binding_prims: list = []         # prims bound in one ComputeBoundMaterials call
-        self._plans: dict = {}                 # prototype path -> _PrototypePlan or None
-        self._bindings_above: dict = {}        # prim path -> it or an ancestor binds a material
+        # The traversal's queue, which `Instancing.read_instance` extends too:
+        self.work: list[tuple] = []            # (kind, prim or path, extra) in traversal order
+        self.binding_prims: list = []          # prims bound in one ComputeBoundMaterials call
 
     # -- traversal ---------------------------------------------------------------------------
     def run(self):
@@ -107,16 +102,16 @@ class _Loader(_MeshReader, _Instancing):
         for prim in it:
             if prim.IsPseudoRoot():
                 continue
-            names = self._visit(prim, it, proxy=False)
+            names = self.visit(prim, it, proxy=False)
             if names is not None and prim.IsInstance():
-                self._instance(prim, names)
-        bound = UsdShade.MaterialBindingAPI.ComputeBoundMaterials(self._binding_prims)[0] \
-            if self._binding_prims else []
-        for kind, prim, extra in self._work:
+                self.read_instance(prim, names)
+        bound = UsdShade.MaterialBindingAPI.ComputeBoundMaterials(self.binding_prims)[0] \
+            if self.binding_prims else []
+        for kind, prim, extra in self.work:
             if kind == "instancer":
-                self._point_instancer(prim)
+                self.read_point_instancer(prim)
             elif kind == "instance":
-                self._instance_meshes(prim, extra, bound)
+                self.read_instance_meshes(prim, extra, bound)
             else:
                 binding, names, proxy = extra
                 material = self.bindings.bound_material(prim, bound[binding])
@@ -124,21 +119,22 @@ class _Loader(_MeshReader, _Instancing):
                     self._mesh(prim, material, names, proxy)
                 else:
                     self._gprim(prim, material)
-        self._build_meshes()
-        self._finish_instances()
-        if self.zero_area:
-            self.warnings.append(f"{self.zero_area} zero-area triangle(s) dropped")
-        if self.empty_meshes:
-            self.warnings.append(f"{len(self.empty_meshes)} empty mesh(es) skipped: "
-                                 + _listed(self.empty_meshes))
-        if self.bad_normals:
-            self.warnings.append(f"{self.bad_normals} zero-length or NaN normal(s) replaced by the "
-                                 "face normal")
-        for feature, paths in sorted(self.unread_features.items()):
+        reader = self.mesh_reader
+        reader.build_meshes(self.meshes)
+        self.finish_instances()
+        if reader.zero_area:
+            self.warnings.append(f"{reader.zero_area} zero-area triangle(s) dropped")
+        if reader.empty_meshes:
+            self.warnings.append(f"{len(reader.empty_meshes)} empty mesh(es) skipped: "
+                                 + _listed(reader.empty_meshes))
+        if reader.bad_normals:
+            self.warnings.append(f"{reader.bad_normals} zero-length or NaN normal(s) replaced by "
+                                 "the face normal")
+        for feature, paths in sorted(reader.unread_features.items()):
             self.warnings.append(f"{feature} not read on {len(paths)} mesh(es): {_listed(paths)}")
-        if self.subdivided:
-            self.warnings.append(f"{self.subdivided} subdivision-surface mesh(es) rendered as their "
-                                 "control cage with smooth normals")
+        if reader.subdivided:
+            self.warnings.append(f"{reader.subdivided} subdivision-surface mesh(es) rendered as "
+                                 "their control cage with smooth normals")
         for name, count in sorted(self.unsupported.items()):
             self.warnings.append(f"{count} {name} prim(s) ignored (not supported)")
         self._draw_modes()
@@ -158,14 +154,15 @@ class _Loader(_MeshReader, _Instancing):
             self.warnings.append(f"model:drawMode {mode!r} not read on {len(paths)} model(s): "
                                  f"{_listed(paths)}; their full geometry is rendered")
 
-    def _kind(self, prim) -> tuple[str, bool]:
+    def kind(self, prim) -> tuple[str, bool]:
+        """(kind, is imageable) of a prim (`_classify`, cached per type name)."""
         type_name = prim.GetTypeName()
         known = self._kinds.get(type_name)
         if known is None:
             known = self._kinds[type_name] = _classify(prim, type_name)
         return known
 
-    def _hidden(self, prim, names) -> bool:
+    def hidden(self, prim, names) -> bool:
         """Invisible, or purpose guide / proxy (unauthored: the fallbacks, visible / default)."""
         if "visibility" in names and \
                 prim.GetAttribute("visibility").Get(*self._at) == UsdGeom.Tokens.invisible:
@@ -173,24 +170,24 @@ class _Loader(_MeshReader, _Instancing):
         return "purpose" in names and prim.GetAttribute("purpose").Get() in (
             UsdGeom.Tokens.guide, UsdGeom.Tokens.proxy)
 
-    def _visit(self, prim, it, proxy: bool):
+    def visit(self, prim, it, proxy: bool):
         """Queue or record one prim; returns its authored property names (a list, empty for a
         non-imageable prim), or None when it is hidden (its subtree is pruned from ``it``)."""
 
-        kind, imageable = self._kind(prim)
+        kind, imageable = self.kind(prim)
         names = prim.GetAuthoredPropertyNames() if imageable else []
-        if imageable and self._hidden(prim, names):
+        if imageable and self.hidden(prim, names):
             it.PruneChildren()
             return None
         if kind == "mesh" or kind == "gprim":
-            self._work.append((kind, prim, (len(self._binding_prims), names, proxy)))
-            self._binding_prims.append(prim)
+            self.work.append((kind, prim, (len(self.binding_prims), names, proxy)))
+            self.binding_prims.append(prim)
             if kind == "gprim" and prim.HasAPI(UsdLux.LightAPI):
                 self._light(prim)
         elif kind == "camera":
             self.cameras.append(prim)
         elif kind == "instancer":
-            self._work.append(("instancer", prim, None))
+            self.work.append(("instancer", prim, None))
             it.PruneChildren()
         elif kind == "light":
             self._light(prim)
@@ -200,6 +197,20 @@ class _Loader(_MeshReader, _Instancing):
         elif prim.HasAPI(UsdLux.LightAPI):   # LightAPI applied to an untyped/other prim
             self._light(prim)
         return names
+
+    def _mesh(self, prim, material: int, names, proxy: bool):
+        """A mesh prim (instance proxies of one prototype mesh share its geometry)."""
+        path = str(prim.GetPath())
+        source = str(prim.GetPrimInPrototype().GetPath()) if proxy else path
+        self.add_instance((source, material), path,
+                          self.xform_cache.GetLocalToWorldTransform(prim),
+                          lambda: self.mesh_reader.read_mesh(prim, material, path, names))
+
+    def _gprim(self, prim, material: int):
+        source = prim.GetPrimInPrototype() if prim.IsInstanceProxy() else prim
+        self.add_instance(("gprim:" + str(source.GetPath()), material), str(prim.GetPath()),
+                          self.xform_cache.GetLocalToWorldTransform(prim),
+                          lambda: self.mesh_reader.gprim_mesh(prim, material))
 
     def _light(self, prim) -> None:
         light = read_light(prim, self.xform_cache, self.time, self.file, self.warnings)
@@ -317,8 +328,8 @@ def load_stage(path: str | os.PathLike, *, time: float | None = None, camera: st
     rs_path = str(rs.GetPath()) if rs is not None else None
     attributes = gipipe_attributes(rs.GetPrim()) if rs is not None else {}
 
-    loader = _Loader(stage, file, time, warnings)
-    loader.lightmap_uv_primvar = attributes.get("gipipe:bake:uvPrimvar", "st1")
+    loader = _Loader(stage, file, time, warnings,
+                     lightmap_uv_primvar=attributes.get("gipipe:bake:uvPrimvar", "st1"))
     try:
         _run_loader(loader, file)
         if not loader.meshes:

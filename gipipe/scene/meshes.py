@@ -1,7 +1,8 @@
-"""Reading UsdGeom.Mesh prims and tessellated gprims: the loader's mesh methods.
+"""Reading UsdGeom.Mesh prims and tessellated gprims: the loader's `MeshReader`.
 
-`_read_mesh` reads and validates one mesh's arrays into a `_RawMesh`; `_build_meshes` then does
-the numeric work (triangulation, culling, normals, primvar expansion) for all meshes at once.
+`MeshReader.read_mesh` reads and validates one mesh's arrays into a `_RawMesh`;
+`MeshReader.build_meshes` then does the numeric work (triangulation, culling, normals, primvar
+expansion) for all meshes at once.
 """
 from __future__ import annotations
 
@@ -27,7 +28,7 @@ NOT_LIGHT_SCHEMAS = frozenset({"MaterialBindingAPI", "GeomModelAPI", "MotionAPI"
 
 @dataclass
 class _RawMesh:
-    """What `_Loader._read_mesh` reads of one UsdGeom.Mesh; turned into a `Mesh` in one batch."""
+    """What `MeshReader.read_mesh` reads of one UsdGeom.Mesh; turned into a `Mesh` in one batch."""
 
     path: str
     points: np.ndarray          # (P, 3) as usd-core returns them (float32 for point3f[])
@@ -42,26 +43,41 @@ class _RawMesh:
     uv1: tuple | None
     light_inputs: LightInputs | None
     # (F,) int32 material index per source face where GeomSubsets of family materialBind bind
-    # other materials to some faces (`_Loader._face_materials`); None: one material.
+    # other materials to some faces (`MeshReader._face_materials`); None: one material.
     face_materials: np.ndarray | None = None
     # GeomSubset path of each material index that ``face_materials`` holds (the piece's name).
     subset_paths: dict | None = None
     uv_name: str = "st"         # the primvar ``uv`` was read from (`MaterialBindings.uv_primvar`)
 
 
-class _MeshReader:
-    """`_Loader`'s mesh and gprim methods (state: see `_Loader.__init__`)."""
+class MeshReader:
+    """Reads the meshes and gprims of one load, and counts what it fixed or skipped.
 
-    def _mesh(self, prim, material: int, names, proxy: bool):
-        """A mesh prim (instance proxies of one prototype mesh share its geometry)."""
-        path = str(prim.GetPath())
-        source = str(prim.GetPrimInPrototype().GetPath()) if proxy else path
-        self._add_instance((source, material), path,
-                           self.xform_cache.GetLocalToWorldTransform(prim),
-                           lambda: self._read_mesh(prim, material, path, names))
+    The loader owns one: `read_mesh` and `gprim_mesh` read one prim each (the loader and its
+    instancing share the results between instances); `build_meshes` then turns every
+    `_RawMesh` of the loader's list into `Mesh` fields at once. The counts (zero-area
+    triangles, bad normals, subdivision meshes, empty meshes, unread features) become the
+    loader's counted warnings.
 
-    def _read_mesh(self, prim, material: int, path: str | None = None,
-                   names=None) -> _RawMesh | None:
+    time: Usd.TimeCode to read at; file: the stage (named in errors); warnings: the load's
+    list; bindings: the load's `MaterialBindings`; lightmap_uv_primvar: the second UV set.
+    """
+
+    def __init__(self, time, file, warnings: list[str], bindings, lightmap_uv_primvar: str):
+        self.time, self.file, self.warnings = time, file, warnings
+        self.bindings = bindings
+        self.lightmap_uv_primvar = str(lightmap_uv_primvar)
+        # Arguments for attribute.Get: none for the default time, which saves usd-core's Python
+        # binding a TimeCode conversion per call (a few us per mesh).
+        self._at = () if time.IsDefault() else (time,)
+        self.zero_area = 0
+        self.bad_normals = 0
+        self.subdivided = 0
+        self.empty_meshes: list[str] = []      # paths, reported as one counted warning
+        self.unread_features: dict[str, list[str]] = {}   # feature -> mesh paths (one warning)
+
+    def read_mesh(self, prim, material: int, path: str | None = None,
+                  names=None) -> _RawMesh | None:
         """The arrays and flags of a UsdGeom.Mesh, validated; the numeric work comes later.
 
         names: the prim's authored property names, when the caller has them. Attributes that
@@ -89,7 +105,7 @@ class _MeshReader:
             self.empty_meshes.append(path)
             return None
         array = np.asarray(points)                  # a view of usd-core's array, no copy
-        # The rest of UsdGeom.Mesh.ValidateTopology runs over all meshes at once (`_build_meshes`).
+        # The rest of UsdGeom.Mesh.ValidateTopology runs over all meshes at once (`build_meshes`).
         normals = read_primvar(prim, "normals", t, authored)
         if normals is None and "normals" in authored:
             attr = UsdGeom.Mesh(prim).GetNormalsAttr()
@@ -127,7 +143,7 @@ class _MeshReader:
             double_sided=bool(token("doubleSided", False)),
             smooth=token("subdivisionScheme", "catmullClark") != UsdGeom.Tokens.none,
             normals=normals, uv=read_primvar(prim, uv_name, t, authored), uv_name=uv_name,
-            uv1=read_primvar(prim, self._lightmap_uv_name(), t, authored),
+            uv1=read_primvar(prim, self.lightmap_uv_primvar, t, authored),
             light_inputs=light_inputs,
             face_materials=face_materials, subset_paths=subset_paths)
 
@@ -164,16 +180,17 @@ class _MeshReader:
             return None, None
         return faces, names
 
-    def _build_meshes(self):
-        """Turn every `_RawMesh` into a `Mesh`: all meshes concatenated, one numpy pass.
+    def build_meshes(self, meshes: list) -> None:
+        """Turn every `_RawMesh` of ``meshes`` (in place) into `Mesh` fields: all meshes
+        concatenated, one numpy pass.
 
-        Meshes whose triangles all have zero area are dropped (and their indices compacted).
-        The `Mesh` records are made by `_finish_instances`, once the transforms are known.
+        A mesh whose triangles all have zero area becomes None (skipped). The `Mesh` records are
+        made by the loader's `finish_instances`, once the transforms are known.
         """
-        slots = [i for i, m in enumerate(self.meshes) if isinstance(m, _RawMesh)]
+        slots = [i for i, m in enumerate(meshes) if isinstance(m, _RawMesh)]
         if not slots:
             return
-        raws = [self.meshes[i] for i in slots]
+        raws = [meshes[i] for i in slots]
         r_count = len(raws)
         n_points = np.array([len(r.points) for r in raws], np.int64)
         n_faces = np.array([len(r.counts) for r in raws], np.int64)
@@ -250,7 +267,7 @@ class _MeshReader:
                 normals[3 * tris.start:3 * tris.stop] = authored
                 self.bad_normals += bad
             uvs[r] = (self._uv(raw.uv, topo, raw.uv_name, raw.path),
-                      self._uv(raw.uv1, topo, self._lightmap_uv_name(), raw.path))
+                      self._uv(raw.uv1, topo, self.lightmap_uv_primvar, raw.path))
         used = np.zeros(len(points), bool)
         used[corner_points] = True
         point_mesh = np.repeat(np.arange(r_count), n_points)
@@ -269,7 +286,7 @@ class _MeshReader:
             lo, hi = starts[r], starts[r + 1]
             if lo == hi:
                 self.warnings.append(f"{raw.path}: every triangle has zero area; mesh skipped")
-                self.meshes[slot] = None
+                meshes[slot] = None
                 continue
             corners = slice(3 * lo, 3 * hi)
             light_radiance = None
@@ -287,7 +304,7 @@ class _MeshReader:
                 light_radiance=light_radiance,
                 used_points=own if all_used[r] else own[used[point_starts[r]:point_starts[r + 1]]],
                 local_bounds=local_bounds[:, r])
-            self.meshes[slot] = record if raw.face_materials is None else \
+            meshes[slot] = record if raw.face_materials is None else \
                 split_by_material(record, raw.face_materials, raw.subset_paths)
 
     def _check_topology(self, raws, counts, fv_local, face_off, fv_off, n_fv, n_points):
@@ -311,9 +328,6 @@ class _MeshReader:
                                         f"{index}: Vertex must be in the range "
                                         f"[0,{int(n_points[r])}).", raws[r].path)
 
-    def _lightmap_uv_name(self) -> str:
-        return str(getattr(self, "lightmap_uv_primvar", "st1"))
-
     def _uv(self, pv, topo: Topology, name: str, path: str):
         if pv is None:
             return None
@@ -322,9 +336,9 @@ class _MeshReader:
             raise StageError(self.file, f"primvars:{name} contains NaN or Inf", path)
         return uv.astype(np.float32)
 
-    def _gprim_mesh(self, prim, material: int) -> Mesh:
-
-
+    def gprim_mesh(self, prim, material: int) -> Mesh | None:
+        """A gprim (Cube, Sphere, ...) tessellated into a `Mesh` in its own space, without
+        instances yet; None when every triangle has zero area."""
         positions, normals = tessellate_gprim(prim, self.time, self.file)
         cross, area2, keep = cull_zero_area(positions)
         if not keep.all():                 # a gprim too thin for its tessellation
@@ -345,9 +359,3 @@ class _MeshReader:
                     face_ids=np.arange(t, dtype=np.int32), material=material,
                     transforms=np.zeros((0, 4, 4)), instance_paths=(),
                     double_sided=bool(UsdGeom.Gprim(prim).GetDoubleSidedAttr().Get(self.time)))
-
-    def _gprim(self, prim, material: int):
-        source = prim.GetPrimInPrototype() if prim.IsInstanceProxy() else prim
-        self._add_instance(("gprim:" + str(source.GetPath()), material), str(prim.GetPath()),
-                           self.xform_cache.GetLocalToWorldTransform(prim),
-                           lambda: self._gprim_mesh(prim, material))
