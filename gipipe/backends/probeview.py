@@ -8,7 +8,7 @@ A backend that lights the scene from irradiance probes declares
 (its bake's probe positions, validity and irradiance), and the preview finds it through the
 registry; nothing outside the backend knows how it bakes. The irradiance is what the probe's
 spheres show: E(n) = sum_k c_k Y_k(n) in `gipipe.scene.lights`' real SH basis and band order (its
-``_sh9``: Y_00, Y_1-1 ~ y, Y_10 ~ z, Y_11 ~ x, then band 2), already convolved with the clamped
+``sh9``: Y_00, Y_1-1 ~ y, Y_10 ~ z, Y_11 ~ x, then band 2), already convolved with the clamped
 cosine (Ramamoorthi & Hanrahan 2001), so a constant radiance L around the probe is E = pi L.
 """
 from __future__ import annotations
@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gipipe.errors import GipipeError
-from gipipe.scene.lights import _sh9
+from gipipe.scene.lights import sh9
 
 SH_COEFFICIENTS = 9
 
@@ -64,5 +64,5 @@ class ProbeView:
         """E(n) (m, v, 3) of the probes ``which`` (an index or mask selecting m of them) at unit
         directions ``normals`` (v, 3)."""
 
-        basis = _sh9(np.asarray(normals, np.float64))                        # (v, 9)
+        basis = sh9(np.asarray(normals, np.float64))                        # (v, 9)
         return np.einsum("vk,mkc->mvc", basis, self.irradiance_sh[which])

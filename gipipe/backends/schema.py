@@ -30,11 +30,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import typing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from gipipe.backends.base import STAGE_ATTRIBUTES, Declaration, _hints, camel_case
+from gipipe.backends.base import STAGE_ATTRIBUTES, Declaration, camel_case
 from gipipe.backends.registry import available_backends, get_backend
 from gipipe.io.atomic import write_text
 from gipipe.scene.effects import EFFECTS
@@ -119,7 +120,7 @@ def backend_attribute_specs(name: str) -> list[SchemaAttribute]:
     `Settings` (`gipipe.backends.base.Settings.from_stage` reads them), in field order."""
 
     settings = get_backend(name).Settings
-    declared, hints = settings.declarations(), _hints(settings)
+    declared, hints = settings.declarations(), typing.get_type_hints(settings)
     out = []
     for f in dataclasses.fields(settings):
         d = declared.get(f.name, Declaration(""))

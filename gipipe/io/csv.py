@@ -74,8 +74,10 @@ ROW_COLUMNS = COLUMNS[:COLUMNS.index("settings_id") + 1] + ("settings",) + \
 KEY = ("stage", "backend", "preset", "aov", "region", "frame", "metric")   # metric last
 # Key columns a file of an older schema may lack (read as empty: a single frame).
 OPTIONAL_KEY = ("frame",)
-_FLOATS = ("value", "time_ms", "bake_ms", "reference_rel_stderr", "noise_band")
-_INTS = ("width", "height", "reference_spp", "schema", "reference_non_finite")
+# The numeric columns, by type: how a row's cells are written and parsed back (and the
+# dtypes `gipipe.io.dataframe` gives them).
+FLOAT_COLUMNS = ("value", "time_ms", "bake_ms", "reference_rel_stderr", "noise_band")
+INT_COLUMNS = ("width", "height", "reference_spp", "schema", "reference_non_finite")
 SCHEMA = 4   # metrics.csv schema version, written on every row (docs/scoring.md)
 SETTINGS_ID_DIGITS = 12   # hex digits of a settings_id: 48 bits, and the writer refuses a clash
 # Labels of the frame column beyond a frame's own (`gipipe.shot.frame_label`): a shot's aggregate
@@ -146,7 +148,7 @@ def _format(column: str, value) -> str:
         return ""
     if column == "resolved":
         return "true" if value else "false"
-    if column in _FLOATS:
+    if column in FLOAT_COLUMNS:
         return repr(float(value))  # shortest text that reads back to the same float
     return str(value)
 
@@ -186,9 +188,9 @@ def _parse(path, line: int, column: str, text: str):
     if text == "" and column != "value":
         return None
     try:
-        if column in _FLOATS:
+        if column in FLOAT_COLUMNS:
             return float(text)  # 'nan' and 'inf' parse; the gate rejects them
-        if column in _INTS:
+        if column in INT_COLUMNS:
             return int(text)
     except ValueError:
         raise MetricsFileError(f"{path}:{line}: {column}={text!r} is not a number") from None

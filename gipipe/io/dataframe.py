@@ -33,7 +33,7 @@ def read_metrics_frame(path: str | os.PathLike):
         list(metrics_csv.ROW_COLUMNS)
     frame = pd.DataFrame({c: [r.get(c) for r in rows] for c in columns})
     # The CSV module's own lists of numeric columns: one owner of which column is which type.
-    floats, ints = metrics_csv._FLOATS, metrics_csv._INTS
+    floats, ints = metrics_csv.FLOAT_COLUMNS, metrics_csv.INT_COLUMNS
     for column in columns:
         if column in metrics_csv.KEY:
             dtype = "category"

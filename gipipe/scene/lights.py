@@ -256,7 +256,7 @@ def dome_background(lights, directions: np.ndarray) -> np.ndarray | None:
     return total.reshape(d.shape)
 
 
-def _sh9(d: np.ndarray) -> np.ndarray:
+def sh9(d: np.ndarray) -> np.ndarray:
     """The nine real spherical harmonics (..., 9) at unit directions d (..., 3)."""
     x, y, z = d[..., 0], d[..., 1], d[..., 2]
     return np.stack([np.full_like(x, 0.282095), 0.488603 * y, 0.488603 * z, 0.488603 * x,
@@ -266,7 +266,7 @@ def _sh9(d: np.ndarray) -> np.ndarray:
 
 # Ramamoorthi and Hanrahan's convolution with the clamped cosine, divided by pi (irradiance ->
 # reflected radiance of a white Lambertian surface): A_0 = pi, A_1 = 2 pi / 3, A_2 = pi / 4.
-_SH_BAND_SCALE = np.array([1.0, 2 / 3, 2 / 3, 2 / 3, 0.25, 0.25, 0.25, 0.25, 0.25])
+SH_BAND_SCALE = np.array([1.0, 2 / 3, 2 / 3, 2 / 3, 0.25, 0.25, 0.25, 0.25, 0.25])
 
 
 def dome_ambient_sh(lights) -> np.ndarray:
@@ -285,11 +285,11 @@ def dome_ambient_sh(lights) -> np.ndarray:
         d, solid_angle = latlong_directions(h, w)
         world = d @ np.asarray(light.frame, np.float64).T
         weights = np.asarray(light.texture, np.float64)[..., :3] * solid_angle[..., None]
-        projected = np.einsum("hwk,hwc->kc", _sh9(world), weights)   # c_lm = sum T Y dw
-        total += projected * s * _SH_BAND_SCALE[:, None]
+        projected = np.einsum("hwk,hwc->kc", sh9(world), weights)   # c_lm = sum T Y dw
+        total += projected * s * SH_BAND_SCALE[:, None]
     return total
 
 
 def dome_ambient(lights, normals: np.ndarray) -> np.ndarray:
     """E(n) / pi (n, 3) of the dome lights at world unit ``normals`` (n, 3) (module doc)."""
-    return _sh9(np.asarray(normals, np.float64).reshape(-1, 3)) @ dome_ambient_sh(lights)
+    return sh9(np.asarray(normals, np.float64).reshape(-1, 3)) @ dome_ambient_sh(lights)

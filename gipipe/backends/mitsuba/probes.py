@@ -64,7 +64,7 @@ from gipipe.errors import GipipeError, SettingsError
 from gipipe.io.atomic import atomic_path
 from gipipe.io.outputs import safe_name
 from gipipe.jobs import job_key
-from gipipe.scene.lights import _SH_BAND_SCALE, _sh9
+from gipipe.scene.lights import SH_BAND_SCALE, sh9
 from gipipe.scene.world import world_bounds
 from gipipe.shot import dynamic_prims
 
@@ -176,8 +176,8 @@ def static_scene(scene):
     lights = [l if l.mesh_index is None else dataclasses.replace(l, mesh_index=index_map[
         l.mesh_index]) for l in scene.lights
         if l.mesh_index is None or l.mesh_index in index_map]
+    # A copy made by dataclasses.replace starts without the original's cached triangles.
     static = dataclasses.replace(scene, meshes=meshes, lights=lights, bounds=bounds)
-    static._triangles = None
     return static, tuple(dropped)
 
 
@@ -253,13 +253,13 @@ def sh_irradiance_basis(directions: np.ndarray) -> np.ndarray:
     """(..., 9): Y_k(d) times the clamped-cosine convolution A_l (R&H 2001): projecting radiance
     onto it (times the solid angle) gives the irradiance coefficients directly."""
 
-    return _sh9(directions) * (math.pi * _SH_BAND_SCALE)
+    return sh9(directions) * (math.pi * SH_BAND_SCALE)
 
 
 def evaluate_sh(coefficients: np.ndarray, normals: np.ndarray) -> np.ndarray:
     """E(n) (..., 3) of irradiance coefficients (9, 3) at unit normals (..., 3)."""
 
-    return _sh9(np.asarray(normals, np.float64)) @ np.asarray(coefficients, np.float64)
+    return sh9(np.asarray(normals, np.float64)) @ np.asarray(coefficients, np.float64)
 
 
 def _random_rotations(count: int, seed: int) -> np.ndarray:

@@ -18,7 +18,8 @@ void main() {
         return;
     }
     vec3 n = normalize(u_world_from_view * n_view.xyz);
-    // The real basis in gipipe.lights._sh9's order: 1, y, z, x, xy, yz, 3z^2 - 1, xz, x^2 - y^2.
+    // The real basis in the order of gipipe.scene.lights.sh9: 1, y, z, x, xy, yz, 3z^2 - 1,
+    // xz, x^2 - y^2.
     vec3 ambient = 0.282095 * u_sh[0]
         + 0.488603 * (n.y * u_sh[1] + n.z * u_sh[2] + n.x * u_sh[3])
         + 1.092548 * (n.x * n.y * u_sh[4] + n.y * n.z * u_sh[5] + n.x * n.z * u_sh[7])

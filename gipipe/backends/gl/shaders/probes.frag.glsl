@@ -70,7 +70,8 @@ vec3 pr_irradiance(int probe, int first, vec3 n) {
     for (int k = 0; k < 9; ++k) {
         c[k] = texelFetch(u_sh, at + ivec2(k, 0), 0).rgb;
     }
-    // The real basis in gipipe.lights._sh9's order: 1, y, z, x, xy, yz, 3z^2 - 1, xz, x^2 - y^2.
+    // The real basis in the order of gipipe.scene.lights.sh9: 1, y, z, x, xy, yz, 3z^2 - 1,
+    // xz, x^2 - y^2.
     return 0.282095 * c[0]
         + 0.488603 * (n.y * c[1] + n.z * c[2] + n.x * c[3])
         + 1.092548 * (n.x * n.y * c[4] + n.y * n.z * c[5] + n.x * n.z * c[7])
