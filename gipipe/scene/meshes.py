@@ -1,7 +1,8 @@
-"""Reading UsdGeom.Mesh prims and tessellated gprims: the loader's mesh methods.
+"""Reading UsdGeom.Mesh prims and tessellated gprims: the loader's `MeshReader`.
 
-`_read_mesh` reads and validates one mesh's arrays into a `_RawMesh`; `_build_meshes` then does
-the numeric work (triangulation, culling, normals, primvar expansion) for all meshes at once.
+`MeshReader.read_mesh` reads and validates one mesh's arrays into a `_RawMesh`;
+`MeshReader.build_meshes` then does the numeric work (triangulation, culling, normals, primvar
+expansion) for all meshes at once.
 """
 from __future__ import annotations
 
@@ -11,11 +12,12 @@ import numpy as np
 from pxr import UsdGeom, UsdLux, UsdShade, Vt
 
 from gipipe.errors import StageError
-from gipipe.scene.geometry import (_cull_zero_area, _expand, _normalise, _primvar,
-                                   _split_by_material, _Topology, fan_triangulate)
+from gipipe.scene.geometry import (Topology, cull_zero_area, expand_primvar, fan_triangulate,
+                                   normalise, read_primvar, split_by_material)
 from gipipe.scene.gprims import tessellate_gprim
+from gipipe.scene.light_prims import read_light_inputs
 from gipipe.scene.lights import LightInputs, radiometric
-from gipipe.scene.model import Mesh, _per_corner
+from gipipe.scene.model import Mesh, repeat_per_corner
 
 # What a mesh's points may be authored as (point3f[] in the schema; double and half read too).
 POINT_ARRAYS = (Vt.Vec3fArray, Vt.Vec3dArray, Vt.Vec3hArray)
@@ -26,7 +28,7 @@ NOT_LIGHT_SCHEMAS = frozenset({"MaterialBindingAPI", "GeomModelAPI", "MotionAPI"
 
 @dataclass
 class _RawMesh:
-    """What `_Loader._read_mesh` reads of one UsdGeom.Mesh; turned into a `Mesh` in one batch."""
+    """What `MeshReader.read_mesh` reads of one UsdGeom.Mesh; turned into a `Mesh` in one batch."""
 
     path: str
     points: np.ndarray          # (P, 3) as usd-core returns them (float32 for point3f[])
@@ -41,26 +43,41 @@ class _RawMesh:
     uv1: tuple | None
     light_inputs: LightInputs | None
     # (F,) int32 material index per source face where GeomSubsets of family materialBind bind
-    # other materials to some faces (`_Loader._face_materials`); None: one material.
+    # other materials to some faces (`MeshReader._face_materials`); None: one material.
     face_materials: np.ndarray | None = None
     # GeomSubset path of each material index that ``face_materials`` holds (the piece's name).
     subset_paths: dict | None = None
-    uv_name: str = "st"         # the primvar ``uv`` was read from (`_texture_uv_name`)
+    uv_name: str = "st"         # the primvar ``uv`` was read from (`MaterialBindings.uv_primvar`)
 
 
-class _MeshReader:
-    """`_Loader`'s mesh and gprim methods (state: see `_Loader.__init__`)."""
+class MeshReader:
+    """Reads the meshes and gprims of one load, and counts what it fixed or skipped.
 
-    def _mesh(self, prim, material: int, names, proxy: bool):
-        """A mesh prim (instance proxies of one prototype mesh share its geometry)."""
-        path = str(prim.GetPath())
-        source = str(prim.GetPrimInPrototype().GetPath()) if proxy else path
-        self._add_instance((source, material), path,
-                           self.xform_cache.GetLocalToWorldTransform(prim),
-                           lambda: self._read_mesh(prim, material, path, names))
+    The loader owns one: `read_mesh` and `gprim_mesh` read one prim each (the loader and its
+    instancing share the results between instances); `build_meshes` then turns every
+    `_RawMesh` of the loader's list into `Mesh` fields at once. The counts (zero-area
+    triangles, bad normals, subdivision meshes, empty meshes, unread features) become the
+    loader's counted warnings.
 
-    def _read_mesh(self, prim, material: int, path: str | None = None,
-                   names=None) -> _RawMesh | None:
+    time: Usd.TimeCode to read at; file: the stage (named in errors); warnings: the load's
+    list; bindings: the load's `MaterialBindings`; lightmap_uv_primvar: the second UV set.
+    """
+
+    def __init__(self, time, file, warnings: list[str], bindings, lightmap_uv_primvar: str):
+        self.time, self.file, self.warnings = time, file, warnings
+        self.bindings = bindings
+        self.lightmap_uv_primvar = str(lightmap_uv_primvar)
+        # Arguments for attribute.Get: none for the default time, which saves usd-core's Python
+        # binding a TimeCode conversion per call (a few us per mesh).
+        self._at = () if time.IsDefault() else (time,)
+        self.zero_area = 0
+        self.bad_normals = 0
+        self.subdivided = 0
+        self.empty_meshes: list[str] = []      # paths, reported as one counted warning
+        self.unread_features: dict[str, list[str]] = {}   # feature -> mesh paths (one warning)
+
+    def read_mesh(self, prim, material: int, path: str | None = None,
+                  names=None) -> _RawMesh | None:
         """The arrays and flags of a UsdGeom.Mesh, validated; the numeric work comes later.
 
         names: the prim's authored property names, when the caller has them. Attributes that
@@ -88,8 +105,8 @@ class _MeshReader:
             self.empty_meshes.append(path)
             return None
         array = np.asarray(points)                  # a view of usd-core's array, no copy
-        # The rest of UsdGeom.Mesh.ValidateTopology runs over all meshes at once (`_build_meshes`).
-        normals = _primvar(prim, "normals", t, authored)
+        # The rest of UsdGeom.Mesh.ValidateTopology runs over all meshes at once (`build_meshes`).
+        normals = read_primvar(prim, "normals", t, authored)
         if normals is None and "normals" in authored:
             attr = UsdGeom.Mesh(prim).GetNormalsAttr()
             if attr.HasAuthoredValue():
@@ -106,16 +123,16 @@ class _MeshReader:
                                             []).append(path)
         if not NOT_LIGHT_SCHEMAS.issuperset(schemas) and (
                 prim.HasAPI(UsdLux.MeshLightAPI) or prim.HasAPI(UsdLux.LightAPI)):
-            light_inputs = self._light_inputs(prim)
+            light_inputs = read_light_inputs(prim, self.time, self.file)
 
         def token(name, fallback):
             return prim.GetAttribute(name).Get(*at) if name in authored else fallback
 
         face_materials, subset_paths = self._face_materials(prim, path, material, len(counts))
-        uv_name = self._texture_uv_name(material)
+        uv_name = self.bindings.uv_primvar(material)
         if face_materials is not None:
-            others = sorted({self._texture_uv_name(m) for m in np.unique(face_materials).tolist()}
-                            - {uv_name})
+            others = sorted({self.bindings.uv_primvar(m)
+                             for m in np.unique(face_materials).tolist()} - {uv_name})
             if others:
                 self.warnings.append(f"{path}: GeomSubset materials' textures read "
                                      f"{', '.join('primvars:' + o for o in others)}; every face "
@@ -125,8 +142,9 @@ class _MeshReader:
             left_handed=token("orientation", "rightHanded") == UsdGeom.Tokens.leftHanded,
             double_sided=bool(token("doubleSided", False)),
             smooth=token("subdivisionScheme", "catmullClark") != UsdGeom.Tokens.none,
-            normals=normals, uv=_primvar(prim, uv_name, t, authored), uv_name=uv_name,
-            uv1=_primvar(prim, self._lightmap_uv_name(), t, authored), light_inputs=light_inputs,
+            normals=normals, uv=read_primvar(prim, uv_name, t, authored), uv_name=uv_name,
+            uv1=read_primvar(prim, self.lightmap_uv_primvar, t, authored),
+            light_inputs=light_inputs,
             face_materials=face_materials, subset_paths=subset_paths)
 
     def _face_materials(self, prim, path: str, material: int, face_count: int):
@@ -155,23 +173,24 @@ class _MeshReader:
                 raise StageError(self.file, f"GeomSubset face index {int(outside[0])} is outside "
                                             f"the mesh's {face_count} faces", sub_path)
             bound, _ = UsdShade.MaterialBindingAPI(subset.GetPrim()).ComputeBoundMaterial()
-            index = self._bound_material(subset.GetPrim(), bound) if bound else material
+            index = self.bindings.bound_material(subset.GetPrim(), bound) if bound else material
             faces[indices] = index
             names.setdefault(index, sub_path)
         if np.all(faces == material):
             return None, None
         return faces, names
 
-    def _build_meshes(self):
-        """Turn every `_RawMesh` into a `Mesh`: all meshes concatenated, one numpy pass.
+    def build_meshes(self, meshes: list) -> None:
+        """Turn every `_RawMesh` of ``meshes`` (in place) into `Mesh` fields: all meshes
+        concatenated, one numpy pass.
 
-        Meshes whose triangles all have zero area are dropped (and their indices compacted).
-        The `Mesh` records are made by `_finish_instances`, once the transforms are known.
+        A mesh whose triangles all have zero area becomes None (skipped). The `Mesh` records are
+        made by the loader's `finish_instances`, once the transforms are known.
         """
-        slots = [i for i, m in enumerate(self.meshes) if isinstance(m, _RawMesh)]
+        slots = [i for i, m in enumerate(meshes) if isinstance(m, _RawMesh)]
         if not slots:
             return
-        raws = [self.meshes[i] for i in slots]
+        raws = [meshes[i] for i in slots]
         r_count = len(raws)
         n_points = np.array([len(r.points) for r in raws], np.int64)
         n_faces = np.array([len(r.counts) for r in raws], np.int64)
@@ -202,7 +221,7 @@ class _MeshReader:
         corner_points = np.take(fv_points, tri_fv.ravel())
 
         # Zero-area triangles carry no surface: drop them (and count them) before anything else.
-        cross, area2, keep = _cull_zero_area(points, corner_points)
+        cross, area2, keep = cull_zero_area(points, corner_points)
         if not keep.all():
             self.zero_area += int((~keep).sum())
             tri_fv, tri_face, tri_mesh = tri_fv[keep], tri_face[keep], tri_mesh[keep]
@@ -219,7 +238,7 @@ class _MeshReader:
         per_corner = smooth | np.array([r.normals is not None for r in raws])
         # Corner normals only where some mesh needs them (smooth or authored); flat-shaded
         # meshes keep their face normals.
-        normals = _per_corner(face_normals) if per_corner.any() else None
+        normals = repeat_per_corner(face_normals) if per_corner.any() else None
         unit_face = np.ascontiguousarray(unit.T) if per_corner.any() else None  # (T, 3) f64
         if smooth.any():
             fv_face = np.repeat(np.arange(len(counts)), counts)
@@ -228,7 +247,7 @@ class _MeshReader:
             point_n = np.stack([np.bincount(fv_points, weights=face_n[fv_face, c],
                                             minlength=len(points)) for c in range(3)], axis=1)
             corner_smooth = np.repeat(smooth[tri_mesh], 3)
-            smooth_n, bad = _normalise(point_n[corner_points[corner_smooth]],
+            smooth_n, bad = normalise(point_n[corner_points[corner_smooth]],
                                        np.repeat(unit_face, 3, axis=0)[corner_smooth])
             normals[corner_smooth] = smooth_n
             self.bad_normals += bad
@@ -239,21 +258,21 @@ class _MeshReader:
                 continue
             tris = slice(tri_start[r], tri_start[r + 1])
             local_fv = tri_fv[tris].ravel() - fv_off[r]
-            topo = _Topology(int(n_points[r]), int(n_faces[r]), int(n_fv[r]), local_fv,
+            topo = Topology(int(n_points[r]), int(n_faces[r]), int(n_fv[r]), local_fv,
                              tri_face[tris] - face_off[r], raw.indices[local_fv])
             if raw.normals is not None:
-                authored, bad = _normalise(
-                    _expand(*raw.normals, topo, 3, self.file, raw.path, "normals"),
+                authored, bad = normalise(
+                    expand_primvar(*raw.normals, topo, 3, self.file, raw.path, "normals"),
                     np.repeat(unit_face[tris], 3, axis=0))
                 normals[3 * tris.start:3 * tris.stop] = authored
                 self.bad_normals += bad
             uvs[r] = (self._uv(raw.uv, topo, raw.uv_name, raw.path),
-                      self._uv(raw.uv1, topo, self._lightmap_uv_name(), raw.path))
+                      self._uv(raw.uv1, topo, self.lightmap_uv_primvar, raw.path))
         used = np.zeros(len(points), bool)
         used[corner_points] = True
         point_mesh = np.repeat(np.arange(r_count), n_points)
         all_used = np.bincount(point_mesh[~used], minlength=r_count) == 0
-        # Each mesh's own bounds over its used points (for `_world_bounds`), all at once.
+        # Each mesh's own bounds over its used points (for `world_bounds`), all at once.
         low, high = (points, points) if all_used.all() else (
             np.where(used[:, None], points, np.inf), np.where(used[:, None], points, -np.inf))
         local_bounds = np.stack([np.minimum.reduceat(low, pt_off[:-1]),
@@ -267,7 +286,7 @@ class _MeshReader:
             lo, hi = starts[r], starts[r + 1]
             if lo == hi:
                 self.warnings.append(f"{raw.path}: every triangle has zero area; mesh skipped")
-                self.meshes[slot] = None
+                meshes[slot] = None
                 continue
             corners = slice(3 * lo, 3 * hi)
             light_radiance = None
@@ -285,8 +304,8 @@ class _MeshReader:
                 light_radiance=light_radiance,
                 used_points=own if all_used[r] else own[used[point_starts[r]:point_starts[r + 1]]],
                 local_bounds=local_bounds[:, r])
-            self.meshes[slot] = record if raw.face_materials is None else \
-                _split_by_material(record, raw.face_materials, raw.subset_paths)
+            meshes[slot] = record if raw.face_materials is None else \
+                split_by_material(record, raw.face_materials, raw.subset_paths)
 
     def _check_topology(self, raws, counts, fv_local, face_off, fv_off, n_fv, n_points):
         """What `UsdGeom.Mesh.ValidateTopology` checks, in its words, for every mesh at once:
@@ -309,22 +328,19 @@ class _MeshReader:
                                         f"{index}: Vertex must be in the range "
                                         f"[0,{int(n_points[r])}).", raws[r].path)
 
-    def _lightmap_uv_name(self) -> str:
-        return str(getattr(self, "lightmap_uv_primvar", "st1"))
-
-    def _uv(self, pv, topo: _Topology, name: str, path: str):
+    def _uv(self, pv, topo: Topology, name: str, path: str):
         if pv is None:
             return None
-        uv = _expand(*pv, topo, 2, self.file, path, f"primvars:{name}")
+        uv = expand_primvar(*pv, topo, 2, self.file, path, f"primvars:{name}")
         if not np.all(np.isfinite(uv)):
             raise StageError(self.file, f"primvars:{name} contains NaN or Inf", path)
         return uv.astype(np.float32)
 
-    def _gprim_mesh(self, prim, material: int) -> Mesh:
-
-
+    def gprim_mesh(self, prim, material: int) -> Mesh | None:
+        """A gprim (Cube, Sphere, ...) tessellated into a `Mesh` in its own space, without
+        instances yet; None when every triangle has zero area."""
         positions, normals = tessellate_gprim(prim, self.time, self.file)
-        cross, area2, keep = _cull_zero_area(positions)
+        cross, area2, keep = cull_zero_area(positions)
         if not keep.all():                 # a gprim too thin for its tessellation
             self.zero_area += int((~keep).sum())
             positions = positions.reshape(-1, 3, 3)[keep].reshape(-1, 3)
@@ -334,7 +350,7 @@ class _MeshReader:
             self.warnings.append(f"{prim.GetPath()}: every triangle has zero area; gprim skipped")
             return None
         face = np.repeat((cross / area2).T, 3, axis=0)
-        normals, bad = _normalise(normals, face)
+        normals, bad = normalise(normals, face)
         self.bad_normals += bad
         t = len(positions) // 3
         return Mesh(path=str(prim.GetPath()), points=positions,
@@ -343,9 +359,3 @@ class _MeshReader:
                     face_ids=np.arange(t, dtype=np.int32), material=material,
                     transforms=np.zeros((0, 4, 4)), instance_paths=(),
                     double_sided=bool(UsdGeom.Gprim(prim).GetDoubleSidedAttr().Get(self.time)))
-
-    def _gprim(self, prim, material: int):
-        source = prim.GetPrimInPrototype() if prim.IsInstanceProxy() else prim
-        self._add_instance(("gprim:" + str(source.GetPath()), material), str(prim.GetPath()),
-                           self.xform_cache.GetLocalToWorldTransform(prim),
-                           lambda: self._gprim_mesh(prim, material))
