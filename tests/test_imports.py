@@ -253,6 +253,25 @@ def test_the_heavy_finder_sees_mitsuba():
     assert not loaded["__init__"]
 
 
+def test_no_private_name_is_imported_across_modules():
+    """A leading underscore means "this module only": what a module offers its siblings is a
+    public name (docs/contributing.md). Checked for imports (``from gipipe.x import _name``);
+    the package's own dunders (``__version__``) are public."""
+    crossings = []
+    for name, path in _modules().items():
+        tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+        for node, _ in _walk(tree, False):
+            if not isinstance(node, ast.ImportFrom):
+                continue
+            if not node.level and _short(node.module or "") is None:
+                continue
+            crossings += [f"{path.relative_to(ROOT.parent)}:{node.lineno} imports {alias.name}"
+                          for alias in node.names
+                          if alias.name.startswith("_") and not alias.name.endswith("__")]
+    assert not crossings, "private names imported from another module:\n  " + "\n  ".join(
+        crossings)
+
+
 def test_loop_finder_finds_a_loop():
     """The finder itself, on a hand-made graph: a -> b -> c -> a is one loop, d -> a none."""
     edges = [Import("a", "b", False, 1), Import("b", "c", True, 1), Import("c", "a", False, 1),
