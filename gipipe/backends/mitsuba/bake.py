@@ -73,7 +73,7 @@ from gipipe.io.outputs import safe_name
 from gipipe.jobs import job_key
 from gipipe.scene.lightshapes import SHAPED_LIGHT_TYPES
 
-BAKE_VERSION = 10             # bump when a change alters baked values (invalidates caches);
+BAKE_VERSION = 11             # bump when a change alters baked values (invalidates caches);
                               # 3: the camera-relative Mitsuba frame (translate.py);
                               # 4: xatlas sees each mesh instance in its own frame (atlas.py)
                               # 5: ray offsets bounded by the triangle's vertex rounding, shadow
@@ -88,6 +88,8 @@ BAKE_VERSION = 10             # bump when a change alters baked values (invalida
                               #    texels move by float rounding (mean relative 1e-8)
                               # 10: lights of zero power left out, an emitting mesh's BSDF
                               #    textures read at its own st (translate.py)
+                              # 11: cut-outs asked of each scene, never answered by an
+                              #    earlier scene's reused id (cutouts.py)
 MAX_BOUNCES = 4
 # Dr.Jit bytes per lane (texel x sample): each kernel is fused (rays, BSDFs and emitters stay in
 # registers), so what is materialised per lane is the sample value and its square before the

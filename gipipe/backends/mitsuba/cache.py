@@ -45,8 +45,10 @@ def cache_root(setting: str = "") -> Path | None:
 # with gipipe_normalmap, whose diffuse light does not depend on the view, normalmap.py; 8: no
 # ray through a crease leaks, Embree's robust mode and secondary rays leaving from their
 # arriving segment, gipipe/backends/mitsuba/rays.py; 9: lights of zero power left out, an
-# emitting mesh's textures read at its own st, partial opacity rendered, translate.py).
-REFERENCE_VERSION = 9
+# emitting mesh's textures read at its own st, partial opacity rendered, translate.py; 10:
+# whether a scene has cut-out or partially opaque surfaces is asked of that scene, not answered
+# from an earlier scene whose id it reused, cutouts.py).
+REFERENCE_VERSION = 10
 
 
 def cache_key(scene, settings, plan) -> str:

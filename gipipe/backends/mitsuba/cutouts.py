@@ -25,26 +25,21 @@ from gipipe.backends.mitsuba.rays import spawn_ray
 # going).
 CUTOUT_LAYERS = 8
 
-_cache: dict = {}
-
+# The two questions below are asked afresh each time, never cached by ``id(scene)``: a
+# mi.Scene takes neither weak references nor attributes, and the id of a freed scene is reused
+# by the next one, which then got the freed scene's answer (a partially opaque card rendered
+# opaque after enough scenes had come and gone in one process). gipipe's scenes have a shape
+# per material group, so asking costs microseconds.
 
 def has_cutouts(scene) -> bool:
     """Whether some shape of the mi.Scene has a BSDF with a null (pass-through) component."""
-    key = id(scene)
-    if key not in _cache:
-        _cache[key] = any(shape.bsdf() is not None and
-                          mi.has_flag(shape.bsdf().flags(), mi.BSDFFlags.Null)
-                          for shape in scene.shapes())
-    return _cache[key]
+    return any(shape.bsdf() is not None and mi.has_flag(shape.bsdf().flags(), mi.BSDFFlags.Null)
+               for shape in scene.shapes())
 
 
 def has_partial_opacity(scene) -> bool:
     """Whether some shape of the mi.Scene is partially opaque (a `presence` BSDF)."""
-    key = ("partial", id(scene))
-    if key not in _cache:
-        _cache[key] = any(type(shape.bsdf()).__name__ == "PresenceBSDF"
-                          for shape in scene.shapes())
-    return _cache[key]
+    return any(type(shape.bsdf()).__name__ == "PresenceBSDF" for shape in scene.shapes())
 
 
 def presence_seed(scene, next_float):

@@ -68,7 +68,8 @@ from gipipe.scene.lights import SH_BAND_SCALE, sh9
 from gipipe.scene.world import world_bounds
 from gipipe.shot import dynamic_prims
 
-PROBES_VERSION = 1          # bump when a change alters baked values (invalidates caches)
+PROBES_VERSION = 2          # bump when a change alters baked values (invalidates caches);
+                            # 2: cut-outs asked of each scene (cutouts.py)
 SH_COEFFICIENTS = 9
 # DDGI's depth sharpness (Majercik et al. 2019, sec. 4.2; RTXGI's default 50): the exponent of
 # the cosine lobe over which each texel of the depth map averages the rays' distances.
