@@ -1,7 +1,8 @@
 """The raster backend: exact irradiance first, then images against analytic answers and the
 path-traced reference. Every tolerance is stated where it is used.
 
-- The Python closed forms of raster.py against brute-force quadrature over the emitter surface.
+- The Python closed forms of lighting.py (raster's light) against brute-force quadrature over
+  the emitter surface.
 - The GLSL (via the G-buffer) against those Python forms, per pixel, for every light type.
 - A lone plane under a DistantLight: direct = E cos(theta) albedo / pi within 0.5 %.
 - The Cornell box against ``reference`` direct: mean ratio within 2 %, relMSE <= 0.01.
@@ -24,7 +25,7 @@ from gipipe.scene import load_stage
 pytest.importorskip("moderngl")
 
 from gipipe.backends.gl import context as glc  # noqa: E402
-from gipipe.backends.gl import raster  # noqa: E402
+from gipipe.backends.gl import lighting, raster  # noqa: E402
 from gipipe.backends.gl.gbuffer import read_texture, render_gbuffer  # noqa: E402
 from gipipe.backends.registry import get_backend  # noqa: E402
 
@@ -152,10 +153,10 @@ def test_rect_and_disk_closed_forms_match_quadrature(n, centre):
     u, v = np.array([0.5, 0.0, 0.0]), np.array([0.0, 0.0, 0.35])
     rect = [c + su * u + sv * v for su, sv in ((1, 1), (-1, 1), (-1, -1), (1, -1))]
     expected = quadrature_irradiance(*rect_patches(c, u, v, down), n)
-    assert raster.polygon_irradiance(rect, n) == pytest.approx(expected, rel=2e-3, abs=1e-6)
+    assert lighting.polygon_irradiance(rect, n) == pytest.approx(expected, rel=2e-3, abs=1e-6)
     du, dv = np.array([0.4, 0.0, 0.0]), np.array([0.0, 0.0, 0.4])
     expected = quadrature_irradiance(*disk_patches(c, du, dv, down), n)
-    assert raster.disk_irradiance(c, down, du, dv, n) == pytest.approx(expected, rel=2e-3,
+    assert lighting.disk_irradiance(c, down, du, dv, n) == pytest.approx(expected, rel=2e-3,
                                                                         abs=1e-6)
 
 
@@ -169,15 +170,15 @@ def test_sphere_closed_form_matches_quadrature(n, centre, radius):
     pts, nrm, area = sphere_patches(c, radius)
     # Only the hemisphere of the sphere facing the origin is seen from it.
     expected = quadrature_irradiance(pts, -nrm, area, n)
-    assert raster.sphere_irradiance(c, radius, n) == pytest.approx(expected, rel=3e-3, abs=1e-6)
+    assert lighting.sphere_irradiance(c, radius, n) == pytest.approx(expected, rel=3e-3, abs=1e-6)
 
 
 def test_polygon_is_zero_below_the_horizon_and_pi_for_a_huge_emitter():
     n = np.array([0.0, 1.0, 0.0])
     below = [(-1, -1, -1), (1, -1, -1), (1, -1, 1), (-1, -1, 1)]
-    assert raster.polygon_irradiance(below, n) == 0.0
+    assert lighting.polygon_irradiance(below, n) == 0.0
     big = [(-1e4, 1, -1e4), (1e4, 1, -1e4), (1e4, 1, 1e4), (-1e4, 1, 1e4)]
-    assert raster.polygon_irradiance(big, n) == pytest.approx(math.pi, rel=1e-3)
+    assert lighting.polygon_irradiance(big, n) == pytest.approx(math.pi, rel=1e-3)
 
 
 # --------------------------------------------------------------------------------------------
@@ -193,21 +194,21 @@ def _expected_direct(scene, light, p, n, mask, albedo):
                 continue   # behind the one-sided emitter
             c = light.position - x
             u, v = light.axis_u, light.axis_v
-            e = raster.polygon_irradiance([c + u + v, c - u + v, c - u - v, c + u - v], nn)
+            e = lighting.polygon_irradiance([c + u + v, c - u + v, c - u - v, c + u - v], nn)
             value = light.radiance[0] * e
         elif light.type == "disk":
-            value = light.radiance[0] * raster.disk_irradiance(
+            value = light.radiance[0] * lighting.disk_irradiance(
                 light.position - x, light.normal, light.axis_u, light.axis_v, nn)
         elif light.type == "sphere":
-            value = light.radiance[0] * raster.sphere_irradiance(light.position - x, light.radius,
+            value = light.radiance[0] * lighting.sphere_irradiance(light.position - x, light.radius,
                                                                  nn)
         elif light.type == "point":
             d = light.position - x
             value = light.intensity[0] * max(np.dot(nn, d), 0) / np.linalg.norm(d) ** 3
         elif light.type == "mesh":
-            corners, normals, counts = raster.emitter_polygons(scene, light)
+            corners, normals, counts = lighting.emitter_polygons(scene, light)
             value = light.radiance[0] * sum(
-                raster.polygon_irradiance(poly[:k] - x, nn)
+                lighting.polygon_irradiance(poly[:k] - x, nn)
                 for poly, front, k in zip(corners, normals, counts) if front @ (x - poly[0]) > 0)
         out[j, i] = albedo[j, i] / math.pi * value
     return out
@@ -229,8 +230,8 @@ def test_unshadowed_direct_equals_closed_form_per_pixel(backend, tmp_path, light
     """GLSL (float32) against the float64 mirrors: 1e-3 relative where the value matters."""
     scene = load_stage(light_stage(tmp_path / "s.usda", light, resolution=(24, 24), **dict(args)))
     gb = render_gbuffer(scene)
-    lighting = raster.shade_direct(scene, gb, raster.RasterSettings(shadows=False))
-    got = read_texture(lighting.direct)[..., 0]
+    light = lighting.shade_direct(scene, gb, lighting.ShadowSettings(shadows=False))
+    got = read_texture(light.direct)[..., 0]
     p, n, mask = world_samples(gb)
     emitter = next(l for l in scene.lights if l.type != "dome")
     expected = _expected_direct(scene, emitter, p, n, mask, gb.read("albedo")[..., 0])
@@ -390,6 +391,6 @@ def test_presets_and_settings(backend):
 def test_cornell_light_quad_is_one_polygon():
     scene = load_stage(STAGES / "cornell_box.usda", resolution=(8, 8))
     light = next(l for l in scene.lights if l.type == "mesh")
-    corners, normals, counts = raster.emitter_polygons(scene, light)
+    corners, normals, counts = lighting.emitter_polygons(scene, light)
     assert counts.tolist() == [4]
     np.testing.assert_allclose(normals[0], [0.0, -1.0, 0.0], atol=1e-9)  # emits downwards

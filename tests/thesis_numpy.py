@@ -191,7 +191,7 @@ def run_thesis_passes(scene, backend: str, lit: bool = False, **overrides):
     from gipipe.backends.gl import blur as filters
     from gipipe.backends.gl import thesis
     from gipipe.backends.gl.gbuffer import render_gbuffer
-    from gipipe.backends.gl.raster import shade_direct
+    from gipipe.backends.gl.lighting import shade_direct
     from gipipe.backends.registry import get_backend
 
     impl = get_backend(backend)

@@ -1,16 +1,14 @@
-"""The frame skeleton of the moderngl backends that draw on the shared G-buffer: ``ssao``,
-``ssdo``, ``hbao`` (through `gipipe.backends.gl.screen_space.ScreenSpaceBackend`), ``gtao`` and
-``probes``.
+"""The frame skeleton of the moderngl backends, which all draw on the shared G-buffer: ``raster``,
+``ssao``, ``ssdo``, ``hbao`` (through `gipipe.backends.gl.screen_space.ScreenSpaceBackend`),
+``gtao`` and ``probes``.
 
 `GLBackend.frames_result` runs, per warm-up and timed frame (`Backend.run_frames`): the frame's
 render targets, the G-buffer (`gipipe.backends.gl.gbuffer.render_gbuffer`) and, when the pass
-graph's schedule (`Backend.schedule`) has the ``direct`` pass, the raster pass' direct light
-(`gipipe.backends.gl.raster.shade_direct`); then the backend's ``body(frame, read)`` draws its
-own passes on them (a `Frame`), and everything the frame holds is released after it. A backend
-writes only its passes; which of the shared ones run is the schedule's to say.
-
-``raster`` itself is below this module (the G-buffer and lighting passes are its own) and keeps
-its frame loop.
+graph's schedule (`Backend.schedule`) has the ``direct`` pass, the direct light
+(`gipipe.backends.gl.lighting.shade_direct`, with the backend's `GLBackend.direct_settings`);
+then the backend's ``body(frame, read)`` draws its own passes on them (a `Frame`), and
+everything the frame holds is released after it. A backend writes only its passes; which of the
+shared ones run is the schedule's to say (``raster``'s body only reads the last frame back).
 """
 from __future__ import annotations
 
@@ -21,7 +19,7 @@ from gipipe.backends.base import Backend, RenderResult
 from gipipe.backends.gl import blur as filters
 from gipipe.backends.gl.context import PassTimer, get_context
 from gipipe.backends.gl.gbuffer import render_gbuffer
-from gipipe.backends.gl.raster import shade_direct
+from gipipe.backends.gl.lighting import ShadowSettings, shade_direct
 
 
 @dataclass
@@ -70,11 +68,16 @@ class GLBackend(Backend):
     def check_available(self) -> None:
         get_context()
 
+    def direct_settings(self, settings) -> ShadowSettings | None:
+        """The shadow settings (`gipipe.backends.gl.lighting.ShadowSettings`) the frame's direct
+        light is drawn with: None, `shade_direct`'s defaults; raster returns its own."""
+        return None
+
     def frames_result(self, scene, settings, plan, body: Callable[[Frame, bool], tuple],
                       camera=None) -> RenderResult:
         """The frame skeleton (module doc): per warm-up and timed frame the targets, the
         G-buffer of ``scene`` through ``camera`` (default ``scene.camera``) and, when the
-        schedule has the ``direct`` pass, the raster pass' light; then ``body(frame, read) ->
+        schedule has the ``direct`` pass, the direct light; then ``body(frame, read) ->
         (aovs, log)`` draws the backend's passes (``read``: the last frame, whose AOVs
         ({name: (h, w[, c]) array}) become the result's); everything is released after the
         frame. The result holds the last frame's AOVs and log, the timed frames' per-pass
@@ -86,7 +89,8 @@ class GLBackend(Backend):
                           run, timer)
             try:
                 if "direct" in run:
-                    frame.lighting = shade_direct(scene, frame.gbuffer, timer=timer)
+                    frame.lighting = shade_direct(scene, frame.gbuffer,
+                                                  self.direct_settings(settings), timer)
                 return body(frame, read)
             finally:
                 frame.release()

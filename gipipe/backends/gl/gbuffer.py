@@ -48,6 +48,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from gipipe.backends.gl.context import bind_textures, get_context, load_program, timed
+from gipipe.backends.passes import Pass
 from gipipe.scene.camera import Camera
 from gipipe.scene.lights import dome_background, dome_radiance
 from gipipe.scene.lightshapes import light_shapes
@@ -438,6 +439,11 @@ def read_texture(texture) -> np.ndarray:
     w, h = texture.size
     data = np.frombuffer(texture.read(), np.float32).reshape(h, w, texture.components)
     return np.ascontiguousarray(data[::-1])
+
+
+def gbuffer_pass() -> Pass:
+    """The G-buffer pass (`render_gbuffer`): it writes every G-buffer target."""
+    return Pass("gbuffer", writes=GBUFFER_TARGETS)
 
 
 def render_gbuffer(scene, camera: Camera | None = None, timer=None) -> GBuffer:

@@ -71,7 +71,7 @@ from gipipe.backends.gl import blur as filters
 from gipipe.backends.gl.context import (PassTimer, bind_textures, fullscreen_quad, get_context,
                                         load_program, timed)
 from gipipe.backends.gl.frames import Frame, GLBackend
-from gipipe.backends.gl.raster import gbuffer_pass
+from gipipe.backends.gl.gbuffer import gbuffer_pass
 from gipipe.backends.passes import Pass, PassGraph
 from gipipe.errors import GipipeError, SettingsError
 from gipipe.scene import load_stage

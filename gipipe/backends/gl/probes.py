@@ -16,7 +16,7 @@ view, per pixel (``probes.frag.glsl``):
               E = pi L and indirect = albedo L).
 
 ``direct`` is raster's real-time direct light (shadow maps, exact area lights:
-`gipipe.backends.gl.raster.shade_direct`) by default (``direct = raster``: real-time lights plus
+`gipipe.backends.gl.lighting.shade_direct`) by default (``direct = raster``: real-time lights plus
 probes for the bounce, as most engines ship); ``direct = probes`` takes it from the probes'
 direct field instead (baked lights), albedo / pi * E_direct(x, n). ``beauty`` = direct +
 indirect + emission (the G-buffer's), as every backend's. The split is the reference's: light
@@ -47,8 +47,8 @@ from gipipe.backends.base import (ContractProfile, RenderResult, Settings, frame
                                   require_ray_tracing, setting, warmup_setting)
 from gipipe.backends.gl.context import bind_textures, fullscreen_quad, get_context, load_program
 from gipipe.backends.gl.frames import Frame, GLBackend
-from gipipe.backends.gl.gbuffer import read_texture
-from gipipe.backends.gl.raster import direct_radiance, gbuffer_pass, lighting_passes
+from gipipe.backends.gl.gbuffer import gbuffer_pass, read_texture
+from gipipe.backends.gl.lighting import direct_radiance, lighting_passes
 from gipipe.backends.mitsuba.probes import PROBES_VERSION, bake_probes
 from gipipe.backends.passes import Pass, PassGraph
 from gipipe.backends.probeview import ProbeView

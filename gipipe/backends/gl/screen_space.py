@@ -6,7 +6,8 @@ What lives here, so that no backend imports another:
 - the settings they share (`ScreenSpaceSettings`: blur, upsample, noise tile, frames;
   `KernelSettings`: SSAO's and SSDO's kernel) and their quality ladder (`QUALITY_PRESETS`);
 - their pass declarations (`ao_passes`, `screen_space_passes`, `thesis_passes`, with the
-  G-buffer and lighting passes of `gipipe.backends.gl.raster`);
+  G-buffer pass of `gipipe.backends.gl.gbuffer` and the lighting passes of
+  `gipipe.backends.gl.lighting`);
 - their base class (`ScreenSpaceBackend`), on the frame skeleton every GL backend shares
   (`gipipe.backends.gl.frames`: the targets, the G-buffer and the raster pass' light per frame;
   a backend's ``body`` draws its own passes on them);
@@ -28,8 +29,8 @@ from gipipe.backends.gl import thesis
 from gipipe.backends.gl.blur import ambient_of
 from gipipe.backends.gl.context import load_program
 from gipipe.backends.gl.frames import Frame, GLBackend
-from gipipe.backends.gl.gbuffer import read_texture
-from gipipe.backends.gl.raster import gbuffer_pass, lighting_passes
+from gipipe.backends.gl.gbuffer import gbuffer_pass, read_texture
+from gipipe.backends.gl.lighting import lighting_passes
 from gipipe.backends.passes import Pass, PassGraph
 from gipipe.errors import SettingsError
 
@@ -207,7 +208,7 @@ def screen_space_passes(name: str, settings, plan, ao_reads=(), downsample_reads
     writes beauty and the composed direct (and SSDO's indirect, ``bounce``). With downsampling
     and a composite, the composite upsamples (so the upsample pass is not declared). ``extra``:
     passes before the AO chain (SSDO's peel); ``scene`` names the shadow-map pass
-    (`gipipe.backends.gl.raster.shadow_map_pass`)."""
+    (`gipipe.backends.gl.lighting.shadow_map_pass`)."""
     fused = bool(settings.downsampling) and "beauty" in plan.aovs
     chain = ao_passes(settings, ao_reads, downsample_reads, fused)
     composed = ("beauty", "lit_direct") + (("lit_indirect",) if bounce else ())

@@ -1,8 +1,8 @@
 """Shadow maps kept between renders: one render of a static light's maps serves a whole shot.
 
 A shadow map depends on the light's views, the casters' geometry and the map size only, never
-on the camera, the frame's time code or the lookup settings (PCF taps, biases). `raster`
-(`gipipe.backends.gl.raster.shade_direct`, which ssao and ssdo call too) keys each light's maps
+on the camera, the frame's time code or the lookup settings (PCF taps, biases). The direct
+light of every GL backend (`gipipe.backends.gl.lighting.shade_direct`) keys each light's maps
 on a digest of exactly those inputs and keeps them here, so the next frame of a shot whose
 light and casters did not move, and every backend and preset asking for the same maps, reuses
 them: the images are bit-identical to a fresh render (tests/test_shadow_reuse.py). A light or
@@ -58,7 +58,7 @@ def budget_bytes() -> int:
 @dataclass(eq=False)
 class ShadowMaps:
     """One light's maps: ``atlases`` (one depth strip per shadow view, in the order of
-    `raster.shadow_views`), ``nbytes`` their size, ``samples`` the ms of each render that drew
+    `lighting.shadow_views`), ``nbytes`` their size, ``samples`` the ms of each render that drew
     them, ``owner`` a weak reference to the `PassTimer` of the render that drew them (None:
     drawn untimed)."""
 

@@ -76,7 +76,7 @@ from gipipe.backends.gl.frames import Frame
 from gipipe.backends.gl.gbuffer import (GBUFFER_TARGETS, GBuffer, cutout_samplers,
                                         gbuffer_textures, geometry_program, scene_geometry,
                                         set_draw_material)
-from gipipe.backends.gl.raster import shade_direct
+from gipipe.backends.gl.lighting import shade_direct
 from gipipe.backends.gl.screen_space import (QUALITY_PRESETS, KernelSettings, ScreenSpaceBackend,
                                              blur_and_compose, frame_log, noise_texture,
                                              projection_uniform, read_outputs, sample_kernel,

@@ -22,7 +22,7 @@ Where Unity has a quantity gipipe does not, the closest twin, and why:
   On the sky Unity's clear value decodes to depth 1 (the far plane): ``th_depth`` gives the
   camera's far clip distance there.
 - Light buffer (GBuffer3: emission + every light, HDR): the raster pass' image before the
-  effect, ``D + rho L_dome + E`` (`gipipe.backends.gl.raster.shade_direct`'s shadowed direct
+  effect, ``D + rho L_dome + E`` (`gipipe.backends.gl.lighting.shade_direct`'s shadowed direct
   light D, the dome's reflected radiance, the G-buffer's emission). This is also the "colour"
   the composition multiplies: in Unity both are the lit frame.
 - ``_Time.x`` (seconds / 20): ``time`` seconds, fixed for every frame of a render, so a render

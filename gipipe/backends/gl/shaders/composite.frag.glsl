@@ -28,7 +28,7 @@ uniform sampler2D u_effect;      // full resolution, blurred (without COMPOSITE_
 uniform sampler2D u_direct;
 uniform sampler2D u_emission;
 uniform sampler2D u_albedo;
-uniform sampler2D u_ambient;     // the dome's E(n) / pi per pixel (raster.DirectLighting.ambient)
+uniform sampler2D u_ambient;     // the dome's E(n) / pi per pixel (lighting.DirectLighting.ambient)
 uniform int u_mode;
 
 layout(location = 0) out vec4 out_beauty;

@@ -1,6 +1,6 @@
 // raster_direct.frag.glsl: direct radiance from one light, added (ONE, ONE) into the direct
 // target: L_o = albedo / pi * E_unshadowed * V, with E from raster_lights.glsl (exact for every
-// area light, raster.py module doc) and V the light's shadow-map visibility.
+// area light, lighting.py module doc) and V the light's shadow-map visibility.
 // Defines: none.
 
 #include "common.glsl"

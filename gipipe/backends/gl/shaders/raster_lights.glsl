@@ -1,7 +1,7 @@
 // raster_lights.glsl: exact unshadowed irradiance E at a point p with unit normal n (view space,
 // world units) from the area lights of gipipe/lights.py. Each returns E / L (multiply by the
 // emitter's radiance L), so that outgoing radiance is albedo / pi * L * result * visibility.
-// Python mirrors of every function (gipipe/backends/gl/raster.py) are what the tests check
+// Python mirrors of every function (gipipe/backends/gl/lighting.py) are what the tests check
 // against brute-force integration. Defines: none.
 //
 //   polygon  Lambert (1760): E / L = 1/2 * sum_i theta_i * dot(n, normalize(v_i x v_i+1)),

@@ -1,5 +1,5 @@
 // shadow.vert.glsl: renders one shadow view (an orthographic view of a DistantLight, or one cube
-// face of a light sample point) of the recentred scene (gipipe/backends/gl/raster.py).
+// face of a light sample point) of the recentred scene (gipipe/backends/gl/lighting.py).
 // Defines: none.
 
 in vec3 in_position;

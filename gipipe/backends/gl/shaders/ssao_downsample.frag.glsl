@@ -15,7 +15,7 @@ uniform sampler2D u_depth;      // full-resolution R32F linear depth, 0 on the s
 uniform sampler2D u_direct;
 uniform sampler2D u_emission;
 uniform sampler2D u_albedo;
-uniform sampler2D u_ambient;    // the dome's E(n) / pi per pixel (raster.DirectLighting)
+uniform sampler2D u_ambient;    // the dome's E(n) / pi per pixel (lighting.DirectLighting)
 uniform int u_sender_mode;
 
 layout(location = 0) out vec4 out_position;

@@ -38,7 +38,7 @@ uniform float u_min_distance;      // lower clamp of d in 1/d^2, world units
 uniform sampler2D u_direct;        // RGBA32F raster direct light (or the sender radiance)
 uniform sampler2D u_emission;
 uniform sampler2D u_albedo;
-uniform sampler2D u_ambient;       // the dome's E(n) / pi per pixel (raster.DirectLighting)
+uniform sampler2D u_ambient;       // the dome's E(n) / pi per pixel (lighting.DirectLighting)
 uniform int u_sender_mode;         // ss_sender_radiance's mode
 #if SSDO_LAYERS == 2
 uniform sampler2D u_position2;     // the second depth layer (ssdo_peel.frag.glsl), full resolution

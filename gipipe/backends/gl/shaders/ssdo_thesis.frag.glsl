@@ -20,7 +20,7 @@ uniform sampler2D u_position;     // RGBA32F view-space position (world units)
 uniform sampler2D u_albedo;
 uniform sampler2D u_direct;       // the raster pass' direct light D (dome excluded)
 uniform sampler2D u_emission;     // E; the dome's radiance on the sky
-uniform sampler2D u_ambient;      // the dome's E(n) / pi per pixel (raster.DirectLighting)
+uniform sampler2D u_ambient;      // the dome's E(n) / pi per pixel (lighting.DirectLighting)
 uniform float u_indirect_radius;  // R_i, world units
 uniform float u_radius;           // R_a, world units
 uniform float u_bias;

@@ -13,7 +13,7 @@ uniform sampler2D u_direct;
 uniform sampler2D u_emission;
 uniform sampler2D u_albedo;
 uniform sampler2D u_depth;
-uniform sampler2D u_ambient;   // the dome's E(n) / pi per pixel (raster.DirectLighting)
+uniform sampler2D u_ambient;   // the dome's E(n) / pi per pixel (lighting.DirectLighting)
 uniform vec2 u_full_size;
 uniform int u_debug;
 
