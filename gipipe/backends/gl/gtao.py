@@ -540,7 +540,7 @@ class GTAOBackend(GLBackend):
     def _frame(self, frame: Frame, scene, settings: GTAOSettings, ao_radius: float,
                constants: dict, *, read: bool) -> dict:
         """GTAO's passes on ``frame`` (`gipipe.backends.gl.frames.Frame`): prepare + main pass
-        (timed as ``ao``), denoise, [upsample]. Returns, when ``read``, {"ao": (h, w) float32,
+        (timed as ``ao``), then [denoise] and [upsample] where ``frame.schedule`` has them. Returns, when ``read``, {"ao": (h, w) float32,
         ["bent_normal": (h, w, 3) float32, world space]}, else {}; the frame's `GTAOConstants`
         go into ``constants`` (``metadata["gtao"]``)."""
         import moderngl
@@ -553,9 +553,11 @@ class GTAOBackend(GLBackend):
         c = half_resolution(full, full_size) if settings.downsampling else full
         w, h = (int(x) for x in c.viewport_size)
         constants.update(c.to_dict())
+        # The refining passes run as the schedule says (`passes`: one per setting that asks).
+        denoise, upsample = "denoise" in frame.schedule, "upsample" in frame.schedule
         # Target 0: the prepare pass's (depth, normal); 1 and 2: AO (ping-pong for the denoise).
         targets = [frame.keep(ctx.texture((w, h), 4, dtype="f4"))
-                   for _ in range(2 if settings.denoise_passes == 0 else 3)]
+                   for _ in range(3 if denoise else 2)]
         framebuffers = [frame.keep(ctx.framebuffer([t])) for t in targets]
         bent = None
         if settings.bent_normals:   # the main pass writes both (full resolution only)
@@ -608,7 +610,7 @@ class GTAOBackend(GLBackend):
             vao.render(moderngl.TRIANGLES)
             vao.release()
         current = 1
-        if settings.denoise_passes:
+        if denoise:
             with timer("denoise"):
                 program = load_program("fullscreen.vert.glsl", "gtao_denoise.frag.glsl",
                                        {"GTAO_ORTHOGRAPHIC": int(c.orthographic)})
@@ -626,7 +628,7 @@ class GTAOBackend(GLBackend):
                     current = 3 - current
                 vao.release()
         result = targets[current]
-        if settings.downsampling:
+        if upsample:
             with timer("upsample"):   # (ao, depth, ...) is the blur's packed layout
                 result = filters.depth_aware_upsample(
                     frame.targets, result, None, gbuffer, settings.downsampling, 0.0,
