@@ -540,9 +540,10 @@ class GTAOBackend(GLBackend):
     def _frame(self, frame: Frame, scene, settings: GTAOSettings, ao_radius: float,
                constants: dict, *, read: bool) -> dict:
         """GTAO's passes on ``frame`` (`gipipe.backends.gl.frames.Frame`): prepare + main pass
-        (timed as ``ao``), then [denoise] and [upsample] where ``frame.schedule`` has them. Returns, when ``read``, {"ao": (h, w) float32,
-        ["bent_normal": (h, w, 3) float32, world space]}, else {}; the frame's `GTAOConstants`
-        go into ``constants`` (``metadata["gtao"]``)."""
+        (timed as ``ao``), then [denoise] and [upsample] where ``frame.schedule`` has them.
+        Returns, when ``read``, {"ao": (h, w) float32, ["bent_normal": (h, w, 3) float32, world
+        space]}, else {}; the frame's `GTAOConstants` go into ``constants``
+        (``metadata["gtao"]``)."""
         import moderngl
 
         ctx = get_context()
