@@ -1,0 +1,129 @@
+"""No bounce light leaks through a crease of the bake: a dark prism lit only from outside, baked at
+every Dr.Jit vector width this CPU runs.
+
+The prism: a floor A (y = 0, facing +y), a wall B meeting it along the z axis at an interior
+angle of WEDGE_DEGREES, and a lid C joining their far edges, all facing in, one unit across and
+one long, its ends open. The only light is a sun shining straight up (+y) onto A's outside: no
+straight line from outside reaches an inside face (the ends are parallel to the sunlight), so
+the bounce light inside is exactly 0, and since every sample is >= 0, every texel of
+irradiance_indirect must read exactly 0. A sample that leaks reads the sun.
+
+How it leaks: a ray hitting B within h / tan(angle) of the crease (h: the robust offset,
+`gipipe.backends.mitsuba.rays`) and leaving off B's plane only starts behind A, whose shadow ray
+towards the sun then passes. The offset counts float ulps of the coordinates, and the bake works
+in the camera-relative frame of `gipipe.backends.mitsuba.translate`, so the prism sits
+CAMERA_DISTANCE of its sizes from the camera, where h is ~7e-3 of its size and the strip that
+leaks ~4 % of B's width (from the offsets' constants). Rays from A's own texels cannot reach
+that strip (they leave A about as high as it reaches: the old code leaked nothing into the
+wedge without a lid, 1000 and 10000 sizes from the camera), but rays from the lid and second
+bounces do. A right-angled crease leaks only where a hit rounds onto the other wall's side,
+far too rarely to measure, so the wedge is acute. Leaving from the segment the ray arrived along
+(``back``, as the reference does) keeps every spawned ray inside.
+
+On the code before (bounce and shadow rays from a hit vertex offset off its own surface only)
+this failed at 16, 8 and 4 lanes alike: 126, 127 and 126 of 9360 texels read light, 50 of the
+lid's 845 at each, up to 2.5 % of the sun's irradiance (mean 1.05e-4). The texels' own first rays are left as they are (a texel point
+is no ray hit); the direct light of a few texels on the crease rows (on the crease exactly,
+where the atlas clamps them onto the triangle) still reads the sun, and is not judged here.
+About 3 s per width.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import gipipe
+from drjit_width import available_widths
+from test_reference_creases import _build_module
+
+ROOT = Path(__file__).resolve().parents[1]
+WEDGE_DEGREES = 10.0
+CAMERA_DISTANCE = 3000.0      # prism sizes from the camera, along (1, 1, 1)
+SIZE, HALF_LENGTH = 1.0, 0.5
+SUN = 1.0                     # irradiance of the sun (normalized DistantLight)
+SETTINGS = dict(texels_per_unit=64.0, indirect_samples=64, light_samples=16, bounces=2,
+                denoise="off")
+
+pytest.importorskip("mitsuba")
+
+
+def build_prism(path: Path) -> Path:
+    """The prism of the module doc, its crease along z through CAMERA_DISTANCE * (1, 1, 1) /
+    sqrt(3), the camera at the origin looking at it."""
+    from pxr import UsdLux
+
+    build = _build_module()
+    stage = build.new_stage(path)
+    grey = build.material(stage, "Grey", (0.8, 0.8, 0.8))
+    theta = math.radians(WEDGE_DEGREES)
+    centre = np.full(3, CAMERA_DISTANCE / math.sqrt(3.0))
+    far = SIZE * np.array([math.cos(theta), math.sin(theta), 0.0])   # B's far edge
+    s, z = SIZE, HALF_LENGTH
+    faces = {"A": [(0, 0, z), (s, 0, z), (s, 0, -z), (0, 0, -z)],
+             "B": [(0, 0, -z), far + (0, 0, -z), far + (0, 0, z), (0, 0, z)],
+             "C": [(s, 0, -z), (s, 0, z), far + (0, 0, z), far + (0, 0, -z)]}
+    for name, corners in faces.items():
+        build.quad(stage, f"/World/Prism/{name}", [tuple(np.add(p, centre)) for p in corners],
+                   grey)
+    sun = UsdLux.DistantLight.Define(stage, "/World/Sun")
+    sun.CreateIntensityAttr(SUN)
+    sun.CreateNormalizeAttr(True)
+    build.place(sun, (0, 0, 0), (90, 0, 0))          # emits along local -z: here +y
+    cam = build.camera(stage, "/World/Camera", (0, 0, 0), tuple(centre + (0.5, 0.1, 0.0)),
+                       clip=(0.01, 1e5))
+    build.render_settings(stage, cam, (16, 16), ao_radius=0.1)
+    stage.GetRootLayer().Save()
+    return path
+
+
+# Runs in a fresh process at one vector width: bakes the stage, writes the baked texels.
+_WORKER = """
+import json, sys
+import numpy as np
+sys.path.insert(0, sys.argv[1])
+import drjit_width
+drjit_width.set_width(int(sys.argv[2]))
+from gipipe.backends.mitsuba.bake import BakeSettings, bake_lightmaps
+from gipipe.scene import load_stage
+stage, out, settings = sys.argv[3], sys.argv[4], json.loads(sys.argv[5])
+lightmaps = bake_lightmaps(load_stage(stage), BakeSettings(**settings), ["irradiance_indirect"])
+filled = lightmaps.atlas.filled
+np.savez(out, indirect=lightmaps.channels["irradiance_indirect"].values[filled],
+         normal=lightmaps.atlas.texel_face_normal[filled])
+"""
+
+
+@pytest.fixture(scope="module")
+def prism(tmp_path_factory):
+    return build_prism(tmp_path_factory.mktemp("bake_creases") / "prism.usda")
+
+
+@pytest.mark.parametrize("width", [16, 8, 4])
+def test_no_bounce_light_leaks_through_a_crease(width, prism, tmp_path):
+    widths = available_widths()
+    if width not in widths:
+        pytest.skip(f"Dr.Jit cannot run {width} LLVM lanes here (available: {widths or 'none'})")
+    out = tmp_path / "texels.npz"
+    package_root = str(Path(gipipe.__file__).resolve().parents[1])
+    env = dict(os.environ, DRJIT_CACHE_DIR=str(tmp_path / "drjit"),
+               GIPIPE_CACHE=str(tmp_path / "cache"), PYTHONPATH=package_root)
+    done = subprocess.run([sys.executable, "-c", _WORKER, str(ROOT / "tests"), str(width),
+                           str(prism), str(out), json.dumps(SETTINGS)],
+                          capture_output=True, text=True, env=env, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    texels = np.load(out)
+    indirect = texels["indirect"].max(axis=-1)
+    assert len(indirect) > 5000 and np.isfinite(indirect).all()
+    lit = indirect > 0
+    lid = texels["normal"][:, 0] < -0.5            # C faces back towards the crease (-x)
+    assert not lit.any(), (
+        f"at {width} lanes, {int(lit.sum())} of {len(lit)} texels inside the dark prism read "
+        f"bounce light ({int((lit & lid).sum())} of the lid's {int(lid.sum())}), up to "
+        f"{indirect.max() / SUN:.3g} of the sun's irradiance (mean {indirect.mean() / SUN:.3g})")
