@@ -73,7 +73,7 @@ from gipipe.io.outputs import safe_name
 from gipipe.jobs import job_key
 from gipipe.scene.lightshapes import SHAPED_LIGHT_TYPES
 
-BAKE_VERSION = 11             # bump when a change alters baked values (invalidates caches);
+BAKE_VERSION = 12             # bump when a change alters baked values (invalidates caches);
                               # 3: the camera-relative Mitsuba frame (translate.py);
                               # 4: xatlas sees each mesh instance in its own frame (atlas.py)
                               # 5: ray offsets bounded by the triangle's vertex rounding, shadow
@@ -90,6 +90,8 @@ BAKE_VERSION = 11             # bump when a change alters baked values (invalida
                               #    textures read at its own st (translate.py)
                               # 11: cut-outs asked of each scene, never answered by an
                               #    earlier scene's reused id (cutouts.py)
+                              # 12: bounce and shadow rays from a bounce hit leave from
+                              #    the segment it arrived along (creases, rays.py)
 MAX_BOUNCES = 4
 # Dr.Jit bytes per lane (texel x sample): each kernel is fused (rays, BSDFs and emitters stay in
 # registers), so what is materialised per lane is the sample value and its square before the
@@ -571,20 +573,26 @@ class _TexelBaker:
     # -- direct irradiance: next-event estimation + cosine sampling, MIS-weighted -------------
     # Veach's power heuristic (`estimators.mis_weight`, shared with the reference): emitter
     # sampling alone has unbounded variance where a surface meets an emitter at an edge.
-    def _nee(self, ts, it, ng, rng, active, p_error, seed=None):
+    def _nee(self, ts, it, ng, rng, active, p_error, seed=None, back=None):
         """Emitter sample at ``it``: (DirectionSample3f, Le / pdf_light, 0 where occluded);
         p_error: the rounding-error bound of ``it.p`` (`rays.spawn_ray`); seed:
-        `cutouts.presence_seed`."""
+        `cutouts.presence_seed`; back: for a vertex a ray hit, the vector from it to that ray's
+        origin (``-ray.d * si.t``), so the shadow ray leaves from the arriving segment as the
+        reference's does (`rays.spawn_shadow_ray`: creases); None for a texel's own point."""
         import drjit as dr
         import mitsuba as mi
 
         from gipipe.backends.mitsuba.cutouts import ray_test_opaque
-        from gipipe.backends.mitsuba.rays import spawn_ray, spawn_ray_to
+        from gipipe.backends.mitsuba.rays import spawn_ray, spawn_ray_to, spawn_shadow_ray
 
         u = mi.Point2f(rng.next_float32(), rng.next_float32())
         ds, weight = ts.mi_scene.sample_emitter_direction(it, u, False, active)
-        shadow = dr.select(dr.isfinite(ds.dist), spawn_ray_to(it.p, ng, ds.p, ds.n, p_error),
-                           spawn_ray(it.p, ng, ds.d, p_error=p_error))
+        if back is None:
+            shadow = dr.select(dr.isfinite(ds.dist),
+                               spawn_ray_to(it.p, ng, ds.p, ds.n, p_error),
+                               spawn_ray(it.p, ng, ds.d, p_error=p_error))
+        else:
+            shadow = spawn_shadow_ray(it.p, ng, ds, p_error, back)
         # A point sampled in the receiver's own plane has pdf -> inf: weight 0, never NaN.
         finite = dr.isfinite(weight[0]) & dr.isfinite(weight[1]) & dr.isfinite(weight[2])
         visible = active & (ds.pdf > 0) & finite
@@ -695,8 +703,12 @@ class _TexelBaker:
             bsdf = si.bsdf(ray)
             ng_y = dr.select(dr.dot(si.n, -ray.d) < 0, -si.n, si.n)
             error_y = hit_error(si, active)
+            # Rays from a vertex a ray hit leave from the segment it arrived along (free space),
+            # not only off its own surface: a hit on a crease lies in the other wall's plane too
+            # (`rays` module doc: creases). The texel's own point above arrived along no ray.
+            back = -ray.d * si.t
             # Next-event estimation at the vertex, MIS-weighted against BSDF sampling.
-            ds, le_weight = self._nee(ts, si, ng_y, rng, active, error_y, seed)
+            ds, le_weight = self._nee(ts, si, ng_y, rng, active, error_y, seed, back)
             wo = si.to_local(ds.d)
             f, pdf_bsdf = bsdf.eval_pdf(ctx, si, wo, active)
             mis = dr.select(ds.delta, 1.0, mis_weight(ds.pdf, pdf_bsdf))
@@ -705,7 +717,7 @@ class _TexelBaker:
             bs, bsdf_weight = bsdf.sample(ctx, si, rng.next_float32(),
                                           mi.Point2f(rng.next_float32(), rng.next_float32()),
                                           active)
-            ray = spawn_ray(si.p, ng_y, si.to_world(bs.wo), p_error=error_y)
+            ray = spawn_ray(si.p, ng_y, si.to_world(bs.wo), p_error=error_y, back=back)
             prev = si
             si = intersect_opaque(ts.mi_scene, ray, active, seed)
             throughput *= bsdf_weight
