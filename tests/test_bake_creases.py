@@ -22,12 +22,12 @@ far too rarely to measure, so the wedge is acute. Leaving from the segment the r
 
 On the code before (bounce and shadow rays from a hit vertex offset off its own surface only)
 this failed at 16, 8 and 4 lanes alike: 126, 127 and 126 of 9360 texels read light, 50 of the
-lid's 845 at each, up to 2.5 % of the sun's irradiance (mean 1.05e-4). The texels' own first rays are left as they are (a texel point
-is no ray hit). Those of texels on a crease still leak, and only irradiance_indirect is judged
-here: the direct light of B's crease row (195 of its 4290 texels, whose points the atlas clamps
-onto the crease, where B's offset starts the shadow ray behind A) reads the sun's full 1.0, and
-65 lid texels along the lid's crease with A read it too.
-About 3 s per width.
+lid's 845 at each, up to 2.5 % of the sun's irradiance (mean 1.05e-4). The texels' own first
+rays are left as they are (a texel point is no ray hit). Those of texels on a crease still
+leak, and only irradiance_indirect is judged here: the direct light of B's crease row (195 of
+its 4290 texels, whose points the atlas clamps onto the crease, where B's offset starts the
+shadow ray behind A) reads the sun's full 1.0, and 65 lid texels along its crease with A read
+it too. About 3 s per width (2-core machine, shared).
 """
 from __future__ import annotations
 
