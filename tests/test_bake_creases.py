@@ -95,10 +95,11 @@ drjit_width.set_width(int(sys.argv[2]))
 from gipipe.backends.mitsuba.bake import BakeSettings, bake_lightmaps
 from gipipe.scene import load_stage
 stage, out, settings = sys.argv[3], sys.argv[4], json.loads(sys.argv[5])
-lightmaps = bake_lightmaps(load_stage(stage), BakeSettings(**settings), ["irradiance_indirect"])
+channels = ["irradiance_direct", "irradiance_indirect"]
+lightmaps = bake_lightmaps(load_stage(stage), BakeSettings(**settings), channels)
 filled = lightmaps.atlas.filled
-np.savez(out, indirect=lightmaps.channels["irradiance_indirect"].values[filled],
-         normal=lightmaps.atlas.texel_face_normal[filled])
+np.savez(out, normal=lightmaps.atlas.texel_face_normal[filled],
+         **{name: lightmaps.channels[name].values[filled] for name in channels})
 """
 
 
@@ -107,11 +108,15 @@ def prism(tmp_path_factory):
     return build_prism(tmp_path_factory.mktemp("bake_creases") / "prism.usda")
 
 
-@pytest.mark.parametrize("width", [16, 8, 4])
-def test_no_bounce_light_leaks_through_a_crease(width, prism, tmp_path):
+@pytest.fixture(scope="module", params=[16, 8, 4])
+def baked(request, prism, tmp_path_factory):
+    """The prism's texels baked at one Dr.Jit vector width: (width, {channel or "normal":
+    (n, 3) array over the filled texels})."""
+    width = request.param
     widths = available_widths()
     if width not in widths:
         pytest.skip(f"Dr.Jit cannot run {width} LLVM lanes here (available: {widths or 'none'})")
+    tmp_path = tmp_path_factory.mktemp(f"bake_creases_{width}")
     out = tmp_path / "texels.npz"
     package_root = str(Path(gipipe.__file__).resolve().parents[1])
     env = dict(os.environ, DRJIT_CACHE_DIR=str(tmp_path / "drjit"),
@@ -120,12 +125,29 @@ def test_no_bounce_light_leaks_through_a_crease(width, prism, tmp_path):
                            str(prism), str(out), json.dumps(SETTINGS)],
                           capture_output=True, text=True, env=env, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
-    texels = np.load(out)
-    indirect = texels["indirect"].max(axis=-1)
-    assert len(indirect) > 5000 and np.isfinite(indirect).all()
-    lit = indirect > 0
-    lid = texels["normal"][:, 0] < -0.5            # C faces back towards the crease (-x)
+    with np.load(out) as texels:
+        return width, dict(texels)
+
+
+def _leaks(baked, channel: str, what: str) -> None:
+    """Every inside texel of ``channel`` reads exactly 0; else a message with the counts."""
+    width, texels = baked
+    value = texels[channel].max(axis=-1)
+    assert len(value) > 5000 and np.isfinite(value).all()
+    lit = value > 0
+    normal = texels["normal"]
+    wall = normal[:, 1] < -0.5                     # B faces down towards A (-y)
+    lid = normal[:, 0] < -0.5                      # C faces back towards the crease (-x)
     assert not lit.any(), (
         f"at {width} lanes, {int(lit.sum())} of {len(lit)} texels inside the dark prism read "
-        f"bounce light ({int((lit & lid).sum())} of the lid's {int(lid.sum())}), up to "
-        f"{indirect.max() / SUN:.3g} of the sun's irradiance (mean {indirect.mean() / SUN:.3g})")
+        f"{what} ({int((lit & wall).sum())} of the wall's {int(wall.sum())}, "
+        f"{int((lit & lid).sum())} of the lid's {int(lid.sum())}), up to "
+        f"{value.max() / SUN:.3g} of the sun's irradiance (mean {value.mean() / SUN:.3g})")
+
+
+def test_no_bounce_light_leaks_through_a_crease(baked):
+    _leaks(baked, "irradiance_indirect", "bounce light")
+
+
+def test_no_direct_light_leaks_through_a_crease(baked):
+    _leaks(baked, "irradiance_direct", "direct light")

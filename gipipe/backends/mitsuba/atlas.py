@@ -419,6 +419,121 @@ def _texel_geometry(tri, texel_triangle, bary):
     return position, normal, face_normal
 
 
+def crease_insets(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """How far each triangle's points must stay off its edges and corners where other surfaces
+    meet them, in units of the points' ray offset (`rays.inset_texel_points`).
+
+    positions: (3T, 3) float64 world corners (``scene.triangles().positions``). Returns
+    (edge, corner), (T, 3) float64 each, >= 0:
+    - edge[:, k], for the edge opposite corner k: cot(angle / 2), the angle the smallest
+      between the triangle and another triangle sharing that edge (both measured perpendicular
+      to it, in their planes; pi, so 0, where none does or the neighbour continues the plane).
+      A point that far off the line leaves a wall at that angle in front of its offset origin by
+      about the offset itself (`rays` module doc: texel points).
+    - corner[:, k]: the distance from corner k that keeps a point that far off every crease
+      edge touching the corner but not the triangle (its coplanar sibling's crease, seen from the
+      vertex they share): cot(angle / 2) / sin(beta), beta the angle between that crease edge
+      and the nearer of the triangle's own edges at the corner (sin(beta) read as 1 from 90
+      degrees: the crease then leaves the corner away from the triangle).
+    Shared means corners equal to 2^-30 of the largest coordinate, across meshes and instances;
+    a wall standing on a face's interior (a T-junction) shares no edge and is not seen.
+    """
+    t = positions.reshape(-1, 3, 3).astype(np.float64)
+    edge_factor = np.zeros((len(t), 3))
+    corner_factor = np.zeros((len(t), 3))
+    if not len(t):
+        return edge_factor, corner_factor
+    grid = max(float(np.abs(t).max()), 1e-300) * 2.0 ** -30
+    _, ids = _weld(np.round(t.reshape(-1, 3) / grid).astype(np.int64))
+    ids = ids.reshape(-1, 3)
+    tri = np.repeat(np.arange(len(t)), 3)
+    k = np.tile(np.arange(3), len(t))
+    a, b = ids[tri, (k + 1) % 3], ids[tri, (k + 2) % 3]
+    pairs = np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1)
+    order = np.lexsort((pairs[:, 1], pairs[:, 0]))
+    pairs, tri, k = pairs[order], tri[order], k[order]
+    same = (pairs[1:] == pairs[:-1]).all(axis=1)
+    if not same.any():
+        return edge_factor, corner_factor
+    # Every two copies of an edge (consecutive in the sort; an edge shared by more than two
+    # triangles, rare, has its copies paired all with all).
+    starts = np.flatnonzero(np.r_[True, ~same])
+    sizes = np.diff(np.r_[starts, len(pairs)])
+    first, second = [np.flatnonzero(same)], [np.flatnonzero(same) + 1]
+    for start, size in zip(starts[sizes > 2], sizes[sizes > 2]):
+        i, j = np.triu_indices(size, 1)
+        first.append(start + i)
+        second.append(start + j)
+    first, second = np.concatenate(first), np.concatenate(second)
+    rows = np.arange(len(t))
+
+    def inward(m):
+        """Unit vector in triangle tri[m]'s plane, perpendicular to its edge k[m], into it."""
+        corners = t[tri[m]]
+        start = corners[np.arange(len(m)), (k[m] + 1) % 3]
+        along = corners[np.arange(len(m)), (k[m] + 2) % 3] - start
+        along /= np.maximum(np.linalg.norm(along, axis=1, keepdims=True), 1e-300)
+        side = corners[np.arange(len(m)), k[m]] - start
+        side -= np.einsum("ij,ij->i", side, along)[:, None] * along
+        return side / np.maximum(np.linalg.norm(side, axis=1, keepdims=True), 1e-300)
+
+    cos = np.clip(np.einsum("ij,ij->i", inward(first), inward(second)), -1.0, 1.0)
+    half = 0.5 * np.arccos(cos)
+    # cot(angle / 2); a flat neighbour's (angle pi, up to rounding) is 0, a fold's unbounded.
+    cot = np.divide(np.cos(half), np.sin(half), out=np.full_like(half, np.inf),
+                    where=np.sin(half) > 0)
+    cot[cos < -1.0 + 1e-12] = 0.0
+    for m in (first, second):
+        np.maximum.at(edge_factor, (tri[m], k[m]), cot)
+    # Crease edges (welded end ids, world ends, factor), each once per direction, by start id.
+    crease = cot > 0
+    if not crease.any():
+        return edge_factor, corner_factor
+    ends = pairs[first[crease]]
+    ends = np.concatenate([ends, ends[:, ::-1]])
+    factor = np.tile(cot[crease], 2)
+    where = np.concatenate([first[crease], first[crease]])
+    local = [(k[where] + 1) % 3, (k[where] + 2) % 3]
+    points = t[tri[where]]
+    end_points = np.stack([points[np.arange(len(where)), local[0]],
+                           points[np.arange(len(where)), local[1]]], axis=1)
+    flip = ids[tri[where], local[0]] != ends[:, 0]      # this copy's first end is the other id
+    end_points[flip] = end_points[flip][:, ::-1]
+    direction = end_points[:, 1] - end_points[:, 0]
+    direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-300)
+    by_start = np.argsort(ends[:, 0], kind="stable")
+    sorted_start = ends[by_start, 0]
+    for c in range(3):
+        vertex = ids[:, c]
+        lo = np.searchsorted(sorted_start, vertex, "left")
+        hi = np.searchsorted(sorted_start, vertex, "right")
+        count = hi - lo
+        if not count.any():
+            continue
+        owner = np.repeat(rows, count)
+        edge = by_start[np.repeat(lo, count) + np.arange(int(count.sum()))
+                        - np.repeat(np.cumsum(count) - count, count)]
+        other = ends[edge, 1]
+        # The triangle's own edges at this corner are the edge factors' business.
+        foreign = (other != ids[owner, (c + 1) % 3]) & (other != ids[owner, (c + 2) % 3])
+        owner, edge = owner[foreign], edge[foreign]
+        if not len(owner):
+            continue
+        sines = []
+        for nxt in ((c + 1) % 3, (c + 2) % 3):
+            side = t[owner, nxt] - t[owner, c]
+            side /= np.maximum(np.linalg.norm(side, axis=1, keepdims=True), 1e-300)
+            # A point along this side, r from the corner, is r sin(beta) off the crease's
+            # line, or r off the crease itself where that leaves the corner away from it.
+            along = np.einsum("ij,ij->i", side, direction[edge])
+            sines.append(np.where(along > 0, np.linalg.norm(np.cross(side, direction[edge]),
+                                                            axis=1), 1.0))
+        sine = np.minimum(sines[0], sines[1])
+        need = np.divide(factor[edge], sine, out=np.full_like(sine, np.inf), where=sine > 0)
+        np.maximum.at(corner_factor[:, c], owner, need)
+    return edge_factor, corner_factor
+
+
 def footprint_texels(uv: np.ndarray, width: int, height: int) -> np.ndarray:
     """(H, W) bool: every texel a bilinear lookup inside some triangle can read.
 

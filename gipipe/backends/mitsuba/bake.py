@@ -92,6 +92,8 @@ BAKE_VERSION = 12             # bump when a change alters baked values (invalida
                               #    earlier scene's reused id (cutouts.py)
                               # 12: bounce and shadow rays from a bounce hit leave from
                               #    the segment it arrived along (creases, rays.py)
+                              # 13: texel points kept off their triangle's edges by their rays'
+                              #    offset reach (creases, rays.py: texel points)
 MAX_BOUNCES = 4
 # Dr.Jit bytes per lane (texel x sample): each kernel is fused (rays, BSDFs and emitters stay in
 # registers), so what is materialised per lane is the sample value and its square before the
@@ -403,6 +405,7 @@ class _TexelBaker:
         # Emitter samples of the direct-light kernel that came back without a finite direction
         # (counted, reported in the bake's log, and given no light; see _direct_kernel).
         self.directionless_samples = 0
+        self._crease_insets = None   # `atlas.crease_insets`, found when first needed
 
     def translated(self, with_emitters: bool):
         if with_emitters not in self._translated:
@@ -425,7 +428,8 @@ class _TexelBaker:
         """
         import mitsuba as mi
 
-        from gipipe.backends.mitsuba.rays import triangle_error
+        from gipipe.backends.mitsuba.rays import (inset_texel_points, offset_reach,
+                                                  triangle_error)
 
         r, c = self.rows[sl], self.cols[sl]
         triangle = self.atlas.texel_triangle[r, c].astype(np.int64)
@@ -438,10 +442,17 @@ class _TexelBaker:
         plane_n = np.divide(plane_n, length, out=np.zeros_like(plane_n), where=length > 0)
         p = ts.to_mitsuba(self.atlas.texel_position[r, c])
         p -= np.einsum("ij,ij->i", p - v0, plane_n)[:, None] * plane_n
-        p = p.astype(np.float32)
         ng = self.atlas.texel_face_normal[r, c].astype(np.float32)
         ns = self.atlas.texel_normal[r, c].astype(np.float32)
         err = triangle_error(*vertices)
+        # A point within its rays' offset of an edge would start them behind a wall meeting
+        # that edge: such points move inside (`rays` module doc: texel points), the rest stay.
+        if self._crease_insets is None:
+            self._crease_insets = atlas_mod.crease_insets(self.scene.triangles().positions)
+        edge_factor, corner_factor = (f[triangle] for f in self._crease_insets)
+        p, _ = inset_texel_points(p, v0, v1, v2, offset_reach(p.astype(np.float32), ng, err),
+                                  edge_factor, corner_factor)
+        p = p.astype(np.float32)
         return (mi.Point3f(p[:, 0], p[:, 1], p[:, 2]), mi.Vector3f(ng[:, 0], ng[:, 1], ng[:, 2]),
                 mi.Vector3f(ns[:, 0], ns[:, 1], ns[:, 2]),
                 mi.Vector3f(err[:, 0], err[:, 1], err[:, 2]))

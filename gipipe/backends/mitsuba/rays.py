@@ -101,6 +101,10 @@ SHADOW_SHORTEN = 1e-3
 # per-axis offset plus error: the cap only binds for rays arriving within ~1/64 rad of grazing
 # (module doc, creases: measured on wedges of 10 .. 160 degrees).
 CREASE_BACKOFF = 64.0
+# A bake texel's point is kept off a crease edge by its rays' offset reach times cot(angle / 2)
+# (module doc: texel points), but by at most this barycentric share per edge (as the atlas's
+# own inset): a sliver or a triangle smaller than the inset keeps its points nearer its edges.
+CREASE_INSET_CAP = 0.25
 UNIT_ROUNDOFF = 2.0 ** -24                       # float32
 VERTEX_ERROR_GAMMA = 7 * UNIT_ROUNDOFF / (1 - 7 * UNIT_ROUNDOFF)   # pbrt-v4's gamma(7)
 
@@ -221,3 +225,82 @@ def spawn_shadow_ray(p, ng, ds, p_error=None, back=None):
     direction = dr.select(finite, d / dist, ds.d)
     maxt = dr.select(finite, dist * (1.0 - SHADOW_SHORTEN), dr.inf)
     return mi.Ray3f(origin, direction, maxt, mi.Float(0.0), dr.zeros(mi.Color0f))
+
+
+def offset_reach(p, ng, p_error):
+    """How far `offset_ray_origin` moves ``p`` to either side of ``ng``, at most: (n,) float64.
+
+    numpy twin of its ulp and absolute offsets (bit for bit on the float32 point) plus the
+    rounding-error term. p: (n, 3) float32 points, ng: (n, 3) float32 unit normals, p_error:
+    (n, 3) float32 `triangle_error` bounds; all Mitsuba space."""
+    import numpy as np
+
+    p = np.asarray(p, np.float32)
+    ng = np.asarray(ng, np.float32)
+    reach = np.zeros(len(p))
+    for side in (1.0, -1.0):
+        n = (side * ng).astype(np.float32)
+        of_i = np.trunc(np.float32(INT_SCALE) * n).astype(np.int32)
+        bits = p.view(np.int32)
+        stepped = (bits + np.where(p < 0, -of_i, of_i)).view(np.float32)
+        near = p.astype(np.float64) + FLOAT_SCALE * n.astype(np.float64)
+        moved = np.where(np.abs(p) < ORIGIN, near, stepped.astype(np.float64))
+        offset = np.linalg.norm(moved - p, axis=1)
+        reach = np.maximum(reach, offset)
+    return reach + np.einsum("ij,ij->i", np.abs(ng.astype(np.float64)),
+                             np.asarray(p_error, np.float64))
+
+
+def inset_texel_points(p, v0, v1, v2, reach, edge_factor, corner_factor):
+    """Bake texel points moved into their triangles: off edge k by ``reach * edge_factor[:, k]``
+    and off corner k by ``reach * corner_factor[:, k]`` (`atlas.crease_insets`), each share
+    capped at CREASE_INSET_CAP (module doc: texel points). A point already that far inside is
+    returned exactly as it was.
+
+    p: (n, 3) float64 points on the triangles (v0, v1, v2) ((n, 3) float64 each), Mitsuba
+    space; reach: (n,) `offset_reach` of the points; edge_factor, corner_factor: (n, 3), for
+    edge k opposite corner k and for corner k. Returns ((n, 3) float64 points, (n,) bool: which
+    moved)."""
+    import numpy as np
+
+    corners = np.stack([v0, v1, v2], axis=1)                     # (n, 3 corners, 3)
+    normal = np.cross(v1 - v0, v2 - v0)
+    area2 = np.linalg.norm(normal, axis=1)
+    live = area2 > 0
+    # Barycentrics: the sub-triangle opposite each corner over the whole.
+    unit = np.divide(normal, area2[:, None], out=np.zeros_like(normal), where=live[:, None])
+    b = np.stack([np.einsum("ij,ij->i", np.cross(corners[:, (k + 1) % 3] - p,
+                                                 corners[:, (k + 2) % 3] - p), unit)
+                  for k in range(3)], axis=1)
+    b = np.divide(b, area2[:, None], out=np.zeros_like(b), where=live[:, None])
+    edge = np.stack([np.linalg.norm(corners[:, (k + 2) % 3] - corners[:, (k + 1) % 3], axis=1)
+                     for k in range(3)], axis=1)
+    altitude = np.divide(area2[:, None], edge, out=np.zeros_like(edge), where=edge > 0)
+
+    def share(distance):
+        """A distance from edge k (or corner k, beyond the parallel to edge k) as a share of
+        the altitude onto edge k, capped."""
+        return np.minimum(np.divide(distance, altitude, out=np.full_like(edge, np.inf),
+                                    where=altitude > 0), CREASE_INSET_CAP)
+
+    floor = np.where(edge_factor > 0, share(reach[:, None] * edge_factor), 0.0)
+    ceiling = 1.0 - np.where(corner_factor > 0, share(reach[:, None] * corner_factor), 0.0)
+    raised, lowered = b < floor, b > ceiling
+    moved = live & (raised | lowered).any(axis=1)
+    # First off the corners: a share above its ceiling gives its surplus to the other two in
+    # proportion to their shares (raising them breaks no floor). Then off the edges: a share
+    # below its floor takes the shortfall from the others, in proportion to their excess over
+    # their floors (lowering them breaks no ceiling; the floors sum to <= 3 CREASE_INSET_CAP
+    # < 1, which leaves enough).
+    surplus = np.where(lowered, b - ceiling, 0.0).sum(axis=1, keepdims=True)
+    rest = np.where(lowered, 0.0, b)
+    b = np.where(lowered, ceiling,
+                 b + surplus * rest / np.maximum(rest.sum(axis=1, keepdims=True), 1e-300))
+    raised = b < floor
+    excess = np.where(raised, 0.0, b - floor)
+    deficit = np.where(raised, floor - b, 0.0).sum(axis=1, keepdims=True)
+    total = np.maximum(excess.sum(axis=1, keepdims=True), 1e-300)
+    inset = np.where(raised, floor, b - deficit * excess / total)
+    out = np.array(p, np.float64, copy=True)
+    out[moved] = np.einsum("nk,nkc->nc", inset[moved], corners[moved])
+    return out, moved
