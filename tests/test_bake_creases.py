@@ -1,5 +1,5 @@
-"""No bounce light leaks through a crease of the bake: a dark prism lit only from outside, baked at
-every Dr.Jit vector width this CPU runs.
+"""No light leaks through a crease of the bake, bounce or direct: a dark prism lit only from
+outside, baked at every Dr.Jit vector width this CPU runs.
 
 The prism: a floor A (y = 0, facing +y), a wall B meeting it along the z axis at an interior
 angle of WEDGE_DEGREES, and a lid C joining their far edges, all facing in, one unit across and
@@ -22,12 +22,16 @@ far too rarely to measure, so the wedge is acute. Leaving from the segment the r
 
 On the code before (bounce and shadow rays from a hit vertex offset off its own surface only)
 this failed at 16, 8 and 4 lanes alike: 126, 127 and 126 of 9360 texels read light, 50 of the
-lid's 845 at each, up to 2.5 % of the sun's irradiance (mean 1.05e-4). The texels' own first
-rays are left as they are (a texel point is no ray hit). Those of texels on a crease still
-leak, and only irradiance_indirect is judged here: the direct light of B's crease row (195 of
-its 4290 texels, whose points the atlas clamps onto the crease, where B's offset starts the
-shadow ray behind A) reads the sun's full 1.0, and 65 lid texels along its crease with A read
-it too. About 3 s per width (2-core machine, shared).
+lid's 845 at each, up to 2.5 % of the sun's irradiance (mean 1.05e-4).
+
+The texels' own first rays: a texel point is no ray hit, and the atlas clamps the points of the
+texels on a crease onto it, where the offset starts their rays behind the other wall. So
+irradiance_direct is judged too (0 everywhere inside: the sun lies behind every inside face).
+Before texel points were kept off crease edges and corners (`rays.inset_texel_points`), 260 of
+the 9360 texels read the sun's direct light at 16, 8 and 4 lanes alike: the wall's crease row
+(195 of its 4290) and 65 of the lid's 845 along its 85-degree crease with the floor, up to 0.985
+of the sun's irradiance (B's cosine), mean 0.0211. AO is not judged: inside a 10-degree wedge
+it has no closed form at the moved points. About 4 s per width (2-core machine, shared).
 """
 from __future__ import annotations
 
@@ -151,3 +155,43 @@ def test_no_bounce_light_leaks_through_a_crease(baked):
 
 def test_no_direct_light_leaks_through_a_crease(baked):
     _leaks(baked, "irradiance_direct", "direct light")
+
+
+def test_crease_insets_of_the_prism(prism):
+    """`atlas.crease_insets` finds the prism's three creases across its prims: cot(a / 2) of
+    the 10-degree crease on one edge of A and one of B, of the 85-degree ones on A's, B's and
+    both of C's, 0 on the open ends and the quads' diagonals."""
+    from gipipe.backends.mitsuba.atlas import crease_insets
+    from gipipe.scene import load_stage
+
+    edge, corner = crease_insets(load_stage(str(prism)).triangles().positions)
+    lid_degrees = 90.0 - WEDGE_DEGREES / 2.0                   # the lid is isosceles
+    expected = sorted([1.0 / math.tan(math.radians(lid_degrees) / 2.0)] * 4
+                      + [1.0 / math.tan(math.radians(WEDGE_DEGREES) / 2.0)] * 2)
+    assert edge.shape == (6, 3)
+    # The stage stores float32 points ~1700 units from the origin: they round by ~6e-5 of the
+    # prism's size, which moves these factors by up to 4e-4 of themselves.
+    np.testing.assert_allclose(sorted(edge[edge > 0]), expected, rtol=1e-3)
+    assert (corner >= 0).all() and np.isfinite(corner).all()
+
+
+def test_texel_points_beyond_the_inset_stay():
+    """`rays.inset_texel_points` leaves a point already off the crease by the inset bit for bit
+    and moves the rest onto the triangle, that far off it (analytic: distance to a line)."""
+    from gipipe.backends.mitsuba.rays import inset_texel_points
+
+    rng = np.random.default_rng(3)
+    n = 4000
+    v0, v1, v2 = (np.tile(np.asarray(c, float), (n, 1)) for c in
+                  ([0.0, 0.0, 5.0], [3.0, 0.0, 5.0], [0.5, 2.0, 5.0]))
+    b = rng.dirichlet([0.3, 0.3, 0.3], n)
+    p = b[:, :1] * v0 + b[:, 1:2] * v1 + b[:, 2:] * v2
+    reach = np.full(n, 0.01)
+    edge_factor = np.zeros((n, 3))
+    edge_factor[:, 2] = 8.0                      # the edge v0-v1 (y = 0) is a crease
+    out, moved = inset_texel_points(p, v0, v1, v2, reach, edge_factor, np.zeros((n, 3)))
+    inside = p[:, 1] >= 0.08
+    assert np.array_equal(moved, ~inside) and 0 < moved.sum() < n
+    assert np.array_equal(out[inside], p[inside])
+    np.testing.assert_allclose(out[moved, 1], 0.08, rtol=1e-9)   # y: the distance to v0-v1
+    np.testing.assert_allclose(out[:, 2], 5.0, rtol=0, atol=1e-12)

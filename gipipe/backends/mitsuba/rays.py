@@ -66,7 +66,7 @@ arrival), so a flat surface's rays start exactly as high as before and only the 
 changes. Two caps: half the arriving segment, and CREASE_BACKOFF times the largest per-axis
 offset plus error bound; a ray arriving too grazingly for that gets the rest of its lift from
 the offsets above (scaled down). Only rays leaving to the side the ray came from take it; the
-bake's texel points arrive along no ray and keep the plain offsets.
+bake's texel points arrive along no ray and keep the plain offsets (texel points, below).
 
 Measured on wedges (two 40 x 40 or 400 x 400 quads meeting at an interior angle, randomly
 rotated; camera rays from 0.3 .. 5 AO radii aimed at random crease points; AO rays uniform over
@@ -82,6 +82,26 @@ numbers; exact 0.25, SE 0.0011). Ten more runs per angle (tests/test_reference_c
 which checks two of them): none wrong from 5 to 175 degrees on 40- and 400-unit quads, 0.02 %
 on 4000-unit ones (there the vertices round by ~1e-3, as much as the grazing band of 1e-3 the
 judge leaves out, so a few grazing rays count).
+
+Texel points: a bake texel's sample point lies on its triangle and arrived along no ray, so
+there is no free segment to leave from; where the atlas clamps it onto (or near) an edge that
+a wall meets, the offset starts its rays behind that wall. With h the most the offsets move it
+(`offset_reach`, either side), a point d from the edge of a wall at interior angle a starts
+d sin(a) - h cos(a) in front of the wall's plane (with the offset along the normal), at least
+h when d >= h cot(a / 2). So `inset_texel_points` moves each point that much off every edge
+(`atlas.crease_insets`: cot(a / 2) of the smallest angle to a triangle sharing the edge, 0 where
+none does or it continues the plane) and off every corner that a crease edge of a coplanar
+sibling touches (the distance that keeps points near the corner that far off that crease), each
+capped at CREASE_INSET_CAP of the altitude. A point already far enough inside stays bit for bit.
+In the 10-degree prism of tests/test_bake_creases.py, 3000 sizes from the camera (h ~7e-3 of its
+size), 260 of 9360 texels read the sun's direct light through the crease before (the wall's
+crease row, 195, and 65 lid texels along the lid's 85-degree crease); with the inset none do,
+and 1102 points move, by at most 0.16 of the size (at the corner of the wall's other triangle,
+whose diagonal leaves the crease at 45 degrees). The
+ordinary stages' offsets are far below the atlas's own 1/64-texel inset: no point of the
+Cornell box, the hallway or the wall foot moves, 4 of 40706 of two_rooms (<= 0.17 texel, corners
+of thin triangles), 275 of 14521 of the forest (<= 0.1 texel). Not seen: a wall standing on a
+face's interior (a T-junction) shares no edge, and a triangle smaller than the inset (the cap).
 """
 from __future__ import annotations
 
