@@ -97,7 +97,9 @@ In the 10-degree prism of tests/test_bake_creases.py, 3000 sizes from the camera
 size), 260 of 9360 texels read the sun's direct light through the crease before (the wall's
 crease row, 195, and 65 lid texels along the lid's 85-degree crease); with the inset none do,
 and 1102 points move, by at most 0.16 of the size (at the corner of the wall's other triangle,
-whose diagonal leaves the crease at 45 degrees). The
+whose diagonal leaves the crease at 45 degrees); the other 8258 bake ao, irradiance_direct and
+irradiance_indirect bit for bit as before, and the moved ones' AO (R = 0.1 of the size) falls
+from a mean of 0.515 (up to 1.0, through the crack) to 0.168. The
 ordinary stages' offsets are far below the atlas's own 1/64-texel inset: no point of the
 Cornell box, the hallway or the wall foot moves, 4 of 40706 of two_rooms (<= 0.17 texel, corners
 of thin triangles), 275 of 14521 of the forest (<= 0.1 texel). Not seen: a wall standing on a
