@@ -527,7 +527,7 @@ CASES = [
          text(stage('def SphereLight "L"\n{\n    float inputs:exposure = 200\n'
                     '    double3 xformOp:translate = (0, 0, 3)\n'
                     '    uniform token[] xformOpOrder = ["xformOp:translate"]\n}\n')), R,
-         'above 1e+30'),
+         'at most 1e+16 fits'),
     Case("time_codes_nan", "startTimeCode nan, endTimeCode inf", text(stage(
         meta='defaultPrim = "World"\n    metersPerUnit = 1\n    upAxis = "Y"\n'
              '    startTimeCode = nan\n    endTimeCode = inf')), R,

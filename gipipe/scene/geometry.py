@@ -11,6 +11,9 @@ from pxr import UsdGeom
 from gipipe.errors import StageError
 
 
+# The largest world coordinate or size a stage may have: every backend ends in float32.
+MAX_COORDINATE = float(np.finfo(np.float32).max)
+
 GPRIM_TYPES = ("Cube", "Sphere", "Cylinder", "Cone", "Capsule", "Plane")
 
 

@@ -14,7 +14,7 @@ import numpy as np
 from pxr import UsdGeom, UsdLux
 
 from gipipe.errors import StageError
-from gipipe.scene.geometry import world_matrix
+from gipipe.scene.geometry import MAX_COORDINATE, world_matrix
 from gipipe.scene.lights import Light, LightInputs, radiometric
 from gipipe.scene.materials import read_texture_file
 
@@ -73,8 +73,12 @@ def read_light(prim, xform_cache, time, file, warnings: list[str]) -> Light | No
                      **radiometric("distant", inputs, angle_deg=angle))
     if prim.IsA(UsdLux.SphereLight):
         light = UsdLux.SphereLight(prim)
-        scale = float(np.cbrt(abs(np.linalg.det(xf[:3, :3]))))
+        with np.errstate(over="ignore"):    # a scale beyond float64 is refused below
+            scale = float(np.cbrt(abs(np.linalg.det(xf[:3, :3]))))
         radius = size(light.GetRadiusAttr(), "radius") * scale
+        if radius > MAX_COORDINATE:    # its area (radius^2) would overflow float64 here
+            raise StageError(file, f"light radius reaches {radius:.3g} stage units, beyond "
+                                   f"float32's {MAX_COORDINATE:.3g}", path)
         if bool(light.GetTreatAsPointAttr().Get(time)) or radius <= 0:
             return Light(path, "point", position=position, radius=radius,
                          **radiometric("point", inputs, radius=radius))

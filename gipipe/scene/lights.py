@@ -31,6 +31,7 @@ Irradiance Environment Maps", SIGGRAPH 2001, eq. 7-8 and 12).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -163,11 +164,24 @@ def blackbody_rgb(kelvin: float) -> np.ndarray:
 
 
 def scaled_emission(inputs: LightInputs) -> np.ndarray:
-    """``s = intensity * 2^exposure * color`` (3,), the quantity every light type starts from."""
+    """``s = intensity * 2^exposure * color`` (3,) float64, the quantity every light type starts
+    from. Exact where the result is: 2^exposure is applied last, as a power-of-two scaling, so
+    ``exposure = 1100`` (2^1100 overflows float64) with intensity 0 is 0, a value beyond float64
+    is inf (`range_problem` refuses it), and nothing raises."""
     color = np.asarray(inputs.color, dtype=np.float64)
     if inputs.enable_color_temperature:
         color = color * blackbody_rgb(inputs.color_temperature)
-    return inputs.intensity * 2.0 ** inputs.exposure * color
+    whole = math.floor(inputs.exposure)
+    fraction = 2.0 ** (inputs.exposure - whole)                      # in [1, 2)
+    return np.array([_ldexp(inputs.intensity * c * fraction, whole) for c in color])
+
+
+def _ldexp(value: float, exponent: int) -> float:
+    """value * 2^exponent, signed inf where that is beyond float64 (math.ldexp raises)."""
+    try:
+        return math.ldexp(value, exponent)
+    except OverflowError:
+        return math.copysign(math.inf, value)
 
 
 def radiometric(light_type: str, inputs: LightInputs, *, area: float = 0.0, radius: float = 0.0,
@@ -177,18 +191,54 @@ def radiometric(light_type: str, inputs: LightInputs, *, area: float = 0.0, radi
     area: world-space emitting area (units^2) for sphere/rect/disk; radius: world radius of a
     sphere treated as a point. Returns ``{"radiance"|"irradiance"|"intensity": (3,) float64}``.
     """
-    s = scaled_emission(inputs)
+    with np.errstate(over="ignore"):   # a quantity beyond float64 is inf: `range_problem`
+        return _radiometric(light_type, scaled_emission(inputs), inputs.normalize, area,
+                            radius, angle_deg)
+
+
+def _radiometric(light_type: str, s: np.ndarray, normalize: bool, area: float, radius: float,
+                 angle_deg: float) -> dict[str, np.ndarray]:
     if light_type in ("sphere", "rect", "disk"):
-        return {"radiance": s / area if (inputs.normalize and area > 0) else s}
+        return {"radiance": s / area if (normalize and area > 0) else s}
     if light_type == "point":
-        return {"intensity": s / 4.0 if inputs.normalize else s * np.pi * radius ** 2}
+        return {"intensity": s / 4.0 if normalize else s * np.pi * np.float64(radius) ** 2}
     if light_type == "distant":
-        if inputs.normalize or angle_deg <= 0.0:
+        if normalize or angle_deg <= 0.0:
             return {"irradiance": s}
         return {"irradiance": s * np.pi * np.sin(np.radians(angle_deg) / 2.0) ** 2}
     if light_type == "dome":
         return {"radiance": s}
     raise ValueError(f"unknown light type {light_type!r}")
+
+
+# The largest radiance, irradiance or intensity (any channel, with its texture's brightest
+# texel) a light may have. Renderers and the scorer hold pixels in float32 and square them (the
+# MSE's squared differences, a reference pixel's variance over its samples), and a pixel lit by
+# a light is about as bright as its quantity (L for an area or dome light, E / pi for a distant
+# one): (2 x 1e16)^2 x 2^16 samples = 2.6e37 stays below float32's 3.4e38, where 5e29 nits made
+# every MSE inf. 1e16 is ten million times the sun's disc (1.6e9 nits).
+MAX_LIGHT_QUANTITY = 1e16
+
+
+def range_problem(light: Light) -> str | None:
+    """Why ``light`` cannot be rendered (the text of the loader's one-line error), or None: a
+    radiance, irradiance or intensity (times its texture's brightest texel) that is not finite
+    or above `MAX_LIGHT_QUANTITY` in magnitude. A light of quantity 0 is valid (`Light.emits`)."""
+    for key in ("radiance", "irradiance", "intensity"):
+        value = getattr(light, key)
+        if value is None:
+            continue
+        value = np.abs(np.asarray(value, np.float64))
+        if light.texture is not None and light.texture.size:
+            value = value * float(np.max(np.abs(light.texture)))
+        largest = float(np.max(value)) if np.all(np.isfinite(value)) else math.inf
+        if largest > MAX_LIGHT_QUANTITY:
+            what = "beyond float64" if largest == math.inf else f"{largest:.3g}"
+            textured = " times its texture's brightest texel" if light.texture is not None \
+                else ""
+            return (f"light {key}{textured} is {what}; at most {MAX_LIGHT_QUANTITY:.0e} fits "
+                    f"what renderers and scores hold in float32 (docs/lights.md, Range)")
+    return None
 
 
 def dome_radiance(lights) -> np.ndarray:

@@ -18,11 +18,11 @@ import numpy as np
 from pxr import Tf, Usd, UsdGeom, UsdLux, UsdShade
 
 from gipipe.errors import StageError
-from gipipe.scene.lights import Light
+from gipipe.scene.lights import Light, range_problem
 from gipipe.scene.materialx import translation_notes
 from gipipe.scene.bound_materials import MaterialBindings
 from gipipe.scene.cameras import choose_camera, make_camera
-from gipipe.scene.geometry import GPRIM_TYPES
+from gipipe.scene.geometry import GPRIM_TYPES, MAX_COORDINATE
 from gipipe.scene.instancing import Instancing
 from gipipe.scene.layers import captured_stderr, open_stage, tf_message
 from gipipe.scene.light_prims import read_light
@@ -227,11 +227,8 @@ def _dependencies(stage) -> tuple[str, ...]:
     return tuple(sorted(set(deps)))
 
 
-# What a backend can hold: world coordinates within float32's range (every backend ends in
-# float32), light quantities far enough below it that sums over many lights and products with
-# albedos and solid angles stay finite.
-MAX_COORDINATE = float(np.finfo(np.float32).max)
-MAX_LIGHT_QUANTITY = 1e30
+# What a backend can hold: world coordinates within float32's range (`MAX_COORDINATE`); light
+# quantities are bounded by `gipipe.scene.lights.range_problem`.
 
 
 def _check_range(values: np.ndarray, file: Path, what: str, prim: str | None = None) -> None:
@@ -246,20 +243,17 @@ def _check_range(values: np.ndarray, file: Path, what: str, prim: str | None = N
 
 
 def _check_lights(lights: list[Light], file: Path) -> None:
-    """Every light's position in range and its radiometric quantities finite and at most
-    MAX_LIGHT_QUANTITY (``exposure = 200`` is 2^200: finite in float64, inf in float32)."""
+    """Every light's position and size in range and its radiometric quantities within what
+    renderers hold (`range_problem`: ``exposure = 200`` is 2^200, finite in float64, inf in
+    float32)."""
     for light in lights:
         if light.type != "mesh":
-            _check_range(np.concatenate([light.position, light.axis_u, light.axis_v]), file,
+            _check_range(np.concatenate([light.position, light.axis_u, light.axis_v,
+                                         [light.radius]]), file,
                          "light position or size", light.path)
-        for key in ("radiance", "irradiance", "intensity"):
-            value = getattr(light, key)
-            if value is None:
-                continue
-            value = np.asarray(value, np.float64)
-            if not np.all(np.isfinite(value)) or np.abs(value).max() > MAX_LIGHT_QUANTITY:
-                raise StageError(file, f"light {key} {np.max(value):.3g} is not finite or above "
-                                       f"{MAX_LIGHT_QUANTITY:.0e}", light.path)
+        problem = range_problem(light)
+        if problem:
+            raise StageError(file, problem, light.path)
 
 
 MAX_USD_DIAGNOSTICS = 5  # usd-core messages kept as warnings (the rest are counted)
