@@ -528,6 +528,14 @@ CASES = [
                     '    double3 xformOp:translate = (0, 0, 3)\n'
                     '    uniform token[] xformOpOrder = ["xformOp:translate"]\n}\n')), R,
          'at most 1e+16 fits'),
+    Case("light_exposure_1100", "exposure 1100: 2^1100 overflows float64 (was an OverflowError)",
+         text(stage('def RectLight "L"\n{\n    float inputs:exposure = 1100\n}\n')), R,
+         'light radiance is beyond float64'),
+    Case("light_5e29_nits", "a 5e29-nit sphere: finite in float32, its squared errors are not",
+         text(stage('def SphereLight "L"\n{\n    float inputs:intensity = 5e29\n'
+                    '    double3 xformOp:translate = (0, 0, 3)\n'
+                    '    uniform token[] xformOpOrder = ["xformOp:translate"]\n}\n')), R,
+         'light radiance is 5e+29'),
     Case("time_codes_nan", "startTimeCode nan, endTimeCode inf", text(stage(
         meta='defaultPrim = "World"\n    metersPerUnit = 1\n    upAxis = "Y"\n'
              '    startTimeCode = nan\n    endTimeCode = inf')), R,
