@@ -12,14 +12,16 @@ looking up so that most camera samples land on it.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 import gipipe  # noqa: F401
-from gipipe.render import render_scene
+from gipipe.render import render_scene, write_result
 from gipipe.scene import load_stage
 
 mi = pytest.importorskip("mitsuba")
@@ -171,16 +173,19 @@ def test_rect_light_cornell_box_renders_no_non_finite_value(tmp_path):
     assert result.aovs["beauty"].data.mean() > 0   # the light, seen from below
 
 
-def test_non_finite_values_user_data_forces_are_counted_in_timings_json(tmp_path, cli):
-    """A light of 5e29 nits (the loader accepts up to 1e30) is finite, but its squared samples
-    overflow float32 (the per-pixel variance): the guard
-    zeroes those pixels and timings.json counts them per AOV."""
-    stage = author_rect_light_cornell_box(tmp_path / "hot.usda", intensity=5e29,
-                                          resolution=4, effects=("emission",))
-    code, _, err = cli("render", stage, "--backend", "reference", "--spp", "4",
-                       "--cache", "off", "--out", tmp_path / "out")
-    assert code == 0, err
-    timings = json.loads((tmp_path / "out/hot/reference/default/timings.json").read_text())
+def test_non_finite_values_user_data_forces_are_counted_in_timings_json(tmp_path):
+    """A light of 5e29 nits is finite, but its squared samples overflow float32 (the per-pixel
+    variance): the guard zeroes those pixels and timings.json counts them per AOV. The loader
+    refuses such a light (docs/lights.md, Range), so the scene is loaded at a light the loader
+    accepts and brightened in memory, as another loader's scene could arrive."""
+    scene = load_stage(author_rect_light_cornell_box(tmp_path / "hot.usda", resolution=4,
+                                                     effects=("emission",)))
+    (light,) = scene.lights
+    hot = dataclasses.replace(light, radiance=np.full(3, 5e29))
+    scene = dataclasses.replace(scene, lights=[hot])
+    result = render_scene(scene, "reference", spp=4, seed=0, cache_dir="off")
+    folder = write_result(result, tmp_path / "out", "hot")
+    timings = json.loads((Path(folder) / "timings.json").read_text())
     assert timings["non_finite"]["emission"] > 0
     assert timings["non_finite"]["beauty"] > 0
     assert any("non-finite" in line for line in timings["log"])
