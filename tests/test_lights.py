@@ -171,6 +171,30 @@ def test_every_usdlux_type_through_the_loader(usda):
     assert any("CylinderLight not supported" in w for w in scene.warnings)
 
 
+@pytest.mark.parametrize("angle", [180.0, 270.0, 360.0])
+def test_distant_light_wider_than_the_hemisphere_is_read_as_the_hemisphere(usda, angle):
+    """An angle above 180 degrees has no disc to integrate over (sin^2(angle / 2) falls back to
+    0 at 360): it is read as 180, E = pi s, with a warning naming the prim."""
+    scene = load_stage(usda(f"""
+def Mesh "Floor"
+{{
+    int[] faceVertexCounts = [4]
+    int[] faceVertexIndices = [0, 1, 2, 3]
+    point3f[] points = [(-5, 0, 5), (5, 0, 5), (5, 0, -5), (-5, 0, -5)]
+}}
+def DistantLight "Sun"
+{{
+    float inputs:intensity = 3
+    float inputs:angle = {angle}
+}}
+"""))
+    (light,) = scene.lights
+    assert light.angle_deg == 180.0
+    np.testing.assert_allclose(light.irradiance, 3 * np.pi, rtol=1e-12)
+    warned = [w for w in scene.warnings if "/Sun" in w and "angle" in w]
+    assert warned if angle > 180 else not warned
+
+
 def test_mesh_light_api_makes_an_emissive_mesh(usda):
     scene = load_stage(usda("""
     def Mesh "Glow" (prepend apiSchemas = ["MeshLightAPI"])

@@ -19,6 +19,8 @@ from gipipe.scene.lights import Light, LightInputs, radiometric
 from gipipe.scene.materials import read_texture_file
 
 
+MAX_DISTANT_ANGLE = 180.0   # degrees: a DistantLight's angle is the full angular diameter
+
 def _with_radiometry(shape: Light, inputs: LightInputs) -> Light:
     """A sphere, rect or disk light with its radiance, from its emitting area (`Light.area`)."""
     return dataclasses.replace(shape, **radiometric(shape.type, inputs, area=shape.area))
@@ -69,6 +71,12 @@ def read_light(prim, xform_cache, time, file, warnings: list[str]) -> Light | No
 
     if prim.IsA(UsdLux.DistantLight):
         angle = size(UsdLux.DistantLight(prim).GetAngleAttr(), "angle")
+        if angle > MAX_DISTANT_ANGLE:
+            # A disc wider than the whole hemisphere means nothing, and sin^2(angle / 2) would
+            # fall again towards 0 at 360; read as the hemisphere, as Cycles clamps its sun.
+            warnings.append(f"{path}: distant light angle {angle:g} degrees is above "
+                            f"{MAX_DISTANT_ANGLE:g}; read as {MAX_DISTANT_ANGLE:g}")
+            angle = MAX_DISTANT_ANGLE
         return Light(path, "distant", position=position, normal=normal, angle_deg=angle,
                      **radiometric("distant", inputs, angle_deg=angle))
     if prim.IsA(UsdLux.SphereLight):
