@@ -7,6 +7,8 @@ the pilot saw as noise-free beside noisy ones still gets a spread.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -80,3 +82,6 @@ def test_decided_variance_and_lambda():
     # lambda is capped at MAX_LAMBDA_GAIN / Var
     assert A.question_lambda(0.0, 1.0) == pytest.approx(A.MAX_LAMBDA_GAIN)
     assert A.question_lambda(0.0, 0.0) == 0.0
+    for broken in ((math.inf, 1.0), (0.0, math.nan)):
+        with pytest.raises(ValueError, match="non-finite"):
+            A.question_lambda(*broken)

@@ -83,9 +83,14 @@ def decided_variance(delta: float, mse_a: float, mse_b: float, z_threshold: floa
 
 
 def question_lambda(decided_var: float, variance: float) -> float:
-    """lambda_k = 1 / max(T_k, Var_k / MAX_LAMBDA_GAIN); 0 when both are 0 (nothing to ask)."""
+    """lambda_k = 1 / max(T_k, Var_k / MAX_LAMBDA_GAIN); 0 when both are 0 (nothing to ask).
+    A non-finite T or Var (an error that overflowed upstream) raises: no weight stands for it."""
+    # Both checked, not their max: max(0.0, nan) is 0.0, which would hide a NaN variance.
+    if not (math.isfinite(decided_var) and math.isfinite(variance)):
+        raise ValueError(f"question_lambda: non-finite input (decided variance {decided_var}, "
+                         f"variance {variance})")
     bound = max(decided_var, variance / MAX_LAMBDA_GAIN)
-    return 1.0 / bound if bound > 0 and math.isfinite(bound) else 0.0
+    return 1.0 / bound if bound > 0 else 0.0
 
 
 def combined_weight(questions) -> np.ndarray | None:

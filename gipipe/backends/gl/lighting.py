@@ -229,10 +229,12 @@ def _concentric(points: np.ndarray) -> np.ndarray:
     a, b = points[:, 0], points[:, 1]
     out = np.zeros_like(points)
     use_a = np.abs(a) > np.abs(b)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        r = np.where(use_a, a, b)
-        phi = np.where(use_a, (np.pi / 4) * (b / a), (np.pi / 2) - (np.pi / 4) * (a / b))
-    phi = np.nan_to_num(phi)
+    r = np.where(use_a, a, b)
+    # Each branch divides by the larger coordinate, which is 0 only at the origin (r = 0, any
+    # angle): the divisor there is 1, so no NaN is made and none needs zeroing.
+    larger = np.where(use_a, a, b)
+    ratio = np.where(use_a, b, a) / np.where(larger == 0, 1.0, larger)
+    phi = np.where(use_a, (np.pi / 4) * ratio, (np.pi / 2) - (np.pi / 4) * ratio)
     out[:, 0], out[:, 1] = r * np.cos(phi), r * np.sin(phi)
     return out
 
