@@ -87,6 +87,10 @@ REFUSED = {
     # ended in "math domain error".
     **{f"{kind}_intensity_5e29": (light(kind, "float inputs:intensity = 5e29"), "/World/L",
                                   f"at most {MAX_LIGHT_QUANTITY:.0e}") for kind in KINDS},
+    # An authored 1e16 is 1.00000003e16 once stored as a float32: above the bound, and the
+    # message shows the digits that say so (three would read "1e+16; at most 1e+16").
+    "sphere_intensity_1e16": (light("SphereLight", "float inputs:intensity = 1e16"), "/World/L",
+                              "is 1.00000003e+16; at most 1e+16"),
     "emissive_5e29": (emissive("(5e29, 5e29, 5e29)"), "/World/E",
                       f"at most {MAX_LIGHT_QUANTITY:.0e}"),
     "sphere_negative_1e20": (light("SphereLight", "color3f inputs:color = (1, -1e20, 1)"),

@@ -233,7 +233,11 @@ def range_problem(light: Light) -> str | None:
             value = value * float(np.max(np.abs(light.texture)))
         largest = float(np.max(value)) if np.all(np.isfinite(value)) else math.inf
         if largest > MAX_LIGHT_QUANTITY:
-            what = "beyond float64" if largest == math.inf else f"{largest:.3g}"
+            # Three digits, or as many as it takes to tell it from the bound (an authored 1e16
+            # is 1.00000003e16 once stored as a float32).
+            what = "beyond float64" if largest == math.inf else next(
+                text for text in (f"{largest:.{d}g}" for d in (3, 9, 17))
+                if float(text) > MAX_LIGHT_QUANTITY)
             textured = " times its texture's brightest texel" if light.texture is not None \
                 else ""
             return (f"light {key}{textured} is {what}; at most {MAX_LIGHT_QUANTITY:.0e} fits "

@@ -182,6 +182,17 @@ def _values(integrator, aovs_out, spectrum) -> dict:
     return parts
 
 
+
+def _add_sums(sums: dict[str, list[np.ndarray]], parts: dict) -> None:
+    """Add one pass' per-pixel (sum, sum of squares) per AOV into ``sums`` (in place)."""
+    for name, (s1, s2) in parts.items():
+        if name in sums:
+            sums[name][0] += s1
+            sums[name][1] += s2
+        else:
+            sums[name] = [s1, s2]
+
+
 def render_moments(mi_scene, sensor, integrator, spp: int, seed: int,
                    max_wavefront: int = 1 << 23, pixel_sampling: str = "box") -> tuple[dict, int]:
     """Trace ``spp`` samples in every pixel; returns ({aov: (sum, sum_sq)}, spp).
@@ -201,12 +212,7 @@ def render_moments(mi_scene, sensor, integrator, spp: int, seed: int,
         n_spp = min(per_pass, spp - done)
         parts = _trace_pass(mi_scene, sensor, integrator, w, h, n_spp,
                             _mix_seed(seed, index), pixel_sampling == "centre")
-        for name, (s1, s2) in parts.items():
-            if name in sums:
-                sums[name][0] += s1
-                sums[name][1] += s2
-            else:
-                sums[name] = [s1, s2]
+        _add_sums(sums, parts)
         done += n_spp
         index += 1
     return {k: (v[0], v[1]) for k, v in sums.items()}, spp
@@ -333,12 +339,7 @@ def render_pixel_moments(mi_scene, sensor, integrator, counts: np.ndarray, first
         sampler = sample_streams(seed, pixel, mi.UInt32(samples[begin:end].astype(np.uint32)))
         parts = _trace_samples(mi_scene, sensor, integrator, w, h, pixel, sampler,
                                pixel_sampling == "centre")
-        for name, (s1, s2) in parts.items():
-            if name in sums:
-                sums[name][0] += s1
-                sums[name][1] += s2
-            else:
-                sums[name] = [s1, s2]
+        _add_sums(sums, parts)
     if not sums:   # nothing traced: zero sums of the integrator's AOVs
         zero = {"ao": ((h, w), 1)} if isinstance(integrator, AOIntegrator) else \
             {name: ((h, w, 3), 3) for name in PATH_AOVS}
