@@ -372,3 +372,16 @@ def test_leak_rejects_non_finite_and_mismatched_input():
         M.leak_metrics(reference, bad, surfaces)
     with pytest.raises(M.MetricError, match="does not match"):
         M.leak_metrics(reference, reference, surfaces[:, :8])
+
+
+def test_squared_differences_that_overflow_are_an_error_not_a_domain_error():
+    """Finite float32 images 1e20 apart square to inf in float32: one MetricError saying so
+    (before: an inf MSE, then PSNR's logarithm raised "math domain error"); so does a relMSE
+    that overflows over a black reference. 1e15 against 1 scores, every value finite."""
+    reference = np.ones((4, 4, 3), np.float32)
+    with pytest.raises(M.MetricError, match="mse, relmse overflow float32"):
+        M.pointwise_metrics(np.full((4, 4, 3), 1e20, np.float32), reference)
+    with pytest.raises(M.MetricError, match="relmse overflow float32"):
+        M.pointwise_metrics(np.full((4, 4, 3), 1e19, np.float32), np.zeros_like(reference))
+    values = M.pointwise_metrics(np.full((4, 4, 3), 1e15, np.float32), reference)
+    assert all(math.isfinite(v) for v in values.values()), values

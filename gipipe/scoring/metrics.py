@@ -137,8 +137,17 @@ def _pointwise(x: np.ndarray, y: np.ndarray) -> dict[str, float]:
     scratch += np.abs(y, out=square)
     scratch += eps
     np.divide(diff, scratch, out=scratch)
-    return {"mse": mse_value, "relmse": relmse_value,
-            "smape": float(scratch.mean(dtype=np.float64))}
+    values = {"mse": mse_value, "relmse": relmse_value,
+              "smape": float(scratch.mean(dtype=np.float64))}
+    overflowed = [name for name, value in values.items() if not math.isfinite(value)]
+    if overflowed:
+        # Finite images (checked) whose squared (or relative squared) differences overflow the
+        # dtype: an error to report, not an inf to carry into a score or PSNR's logarithm
+        # ("math domain error").
+        raise MetricError(f"{', '.join(overflowed)} overflow {x.dtype}: the images are too "
+                          f"bright to score (largest |value| "
+                          f"{float(max(np.max(np.abs(x)), np.max(np.abs(y)))):.3g})")
+    return values
 
 
 def _restrict(x: np.ndarray, y: np.ndarray, mask: np.ndarray | None):
